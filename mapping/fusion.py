@@ -1,0 +1,122 @@
+"""Voxel-wise fusion of DSIs from several cameras in the same reference view (MC-EMVS).
+
+Fusion works on the raw vote counts; the cameras are not normalised against each other first, as in
+MC-EMVS. The default is the harmonic mean ``2uv / (u + v + 0.1)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import numba
+import numpy as np
+
+from core.errors import InputError
+
+FusionMethod = Literal["min", "harmonic", "geometric", "arithmetic", "rms", "max"]
+
+HARMONIC_EPS = np.float32(0.1)
+
+
+def _voxelwise(op: Callable[[float, float], float]):
+    """A parallel numba kernel applying ``op`` to every voxel of two equally shaped flat volumes."""
+
+    @numba.njit(parallel=True, cache=False)
+    def kernel(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+        for i in numba.prange(u.shape[0]):
+            out[i] = op(u[i], v[i])
+
+    return kernel
+
+
+@numba.njit(inline="always")
+def _min(u, v):
+    return min(u, v)
+
+
+@numba.njit(inline="always")
+def _max(u, v):
+    return max(u, v)
+
+
+@numba.njit(inline="always")
+def _harmonic(u, v):
+    return np.float32(2.0) * u * v / (u + v + HARMONIC_EPS)
+
+
+@numba.njit(inline="always")
+def _geometric(u, v):
+    return np.sqrt(u * v)
+
+
+@numba.njit(inline="always")
+def _arithmetic(u, v):
+    return np.float32(0.5) * (u + v)
+
+
+@numba.njit(inline="always")
+def _rms(u, v):
+    return np.sqrt(np.float32(0.5) * (u * u + v * v))
+
+
+_KERNELS = {
+    "min": _voxelwise(_min),
+    "max": _voxelwise(_max),
+    "harmonic": _voxelwise(_harmonic),
+    "geometric": _voxelwise(_geometric),
+    "arithmetic": _voxelwise(_arithmetic),
+    "rms": _voxelwise(_rms),
+}
+
+
+def _flat(a: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    if a.dtype != np.float32 or a.shape != shape:
+        raise InputError(f"DSI {name} must be float32 of shape {shape}, got {a.dtype} {a.shape}")
+    return np.ascontiguousarray(a).reshape(-1)
+
+
+def fuse_two(u: np.ndarray, v: np.ndarray, method: FusionMethod = "harmonic") -> np.ndarray:
+    """Fuse two (D, H, W) float32 volumes voxel by voxel.
+
+    Methods: ``min``; ``harmonic`` 2uv/(u+v+0.1) (default); ``geometric`` sqrt(uv); ``arithmetic``
+    (u+v)/2; ``rms`` sqrt((u²+v²)/2); ``max``.
+    """
+    if method not in _KERNELS:
+        raise InputError(f"fusion method must be one of {sorted(_KERNELS)}, got {method!r}")
+    shape = u.shape
+    out = np.empty(shape, np.float32)
+    _KERNELS[method](_flat(u, "u", shape), _flat(v, "v", shape), out.reshape(-1))
+    return out
+
+
+@numba.njit(parallel=True, cache=True)
+def _harmonic_next(fused: np.ndarray, w: np.ndarray, n: int, out: np.ndarray) -> None:
+    # MC-EMVS harmonicMeanTwoGrids(g, n): a = h / (n - 1), then n a w / (a + w + eps).
+    for i in numba.prange(fused.shape[0]):
+        a = fused[i] / np.float32(n - 1)
+        out[i] = np.float32(n) * a * w[i] / (a + w[i] + HARMONIC_EPS)
+
+
+def fuse(volumes: Sequence[np.ndarray], method: FusionMethod = "harmonic") -> np.ndarray:
+    """Fuse the DSIs of 1, 2 or 3 cameras.
+
+    With three cameras the harmonic mean is MC-EMVS' recursive form (``n a w / (a + w + 0.1)`` with
+    ``a = h / (n - 1)``), ≈ 3 / (1/u + 1/v + 1/w); min and max apply pairwise. MC-EMVS silently skips
+    the third camera for the other means; here they raise instead.
+    """
+    if not 1 <= len(volumes) <= 3:
+        raise InputError(f"fusion takes the DSIs of 1 to 3 cameras, got {len(volumes)}")
+    if len(volumes) == 1:
+        return np.array(volumes[0], dtype=np.float32)
+    fused = fuse_two(volumes[0], volumes[1], method)
+    if len(volumes) == 3:
+        if method in ("min", "max"):
+            fused = fuse_two(fused, volumes[2], method)
+        elif method == "harmonic":
+            out = np.empty_like(fused)
+            _harmonic_next(fused.reshape(-1), _flat(volumes[2], "w", fused.shape), 3, out.reshape(-1))
+            fused = out
+        else:
+            raise InputError(f"three-camera fusion supports min, max and harmonic, not {method!r}")
+    return fused

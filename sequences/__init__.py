@@ -1,0 +1,1 @@
+"""Every file format and data source: DSEC, MVSEC, synthetic scenes, trajectories, DSI files."""
