@@ -134,3 +134,54 @@ def simulate_point_events(
     t_us = np.concatenate(chunks_t)
     polarity = rng.choice(np.array([-1, 1], np.int8), size=len(t_us))
     return EventArray(t_us, np.concatenate(chunks_x), np.concatenate(chunks_y), polarity, (w, h))
+
+
+@dataclass(frozen=True, eq=False)
+class StereoPointSequence:
+    """A stereo event sequence of a point scene with exact geometry.
+
+    Attributes:
+        camera_left, camera_right: sensor cameras.
+        T_left_right: (4, 4) pose of the right camera in the left camera frame.
+        trajectory_left: T_world_left over the sequence.
+        events_left, events_right: the events of each camera.
+        patches: the scene.
+    """
+
+    camera_left: CameraModel
+    camera_right: CameraModel
+    T_left_right: np.ndarray
+    trajectory_left: Trajectory
+    events_left: EventArray
+    events_right: EventArray
+    patches: list[PlanarPatch]
+
+    @property
+    def trajectory_right(self) -> Trajectory:
+        return self.trajectory_left.right_multiply(self.T_left_right)
+
+
+def two_plane_sequence(seed: int = 0, points_per_patch: int = 4000) -> StereoPointSequence:
+    """One second of a stereo rig (240x180, radtan, 0.25 m baseline) sweeping 1 m sideways past a
+    fronto-parallel patch at 3 m and a patch at 5 m tilted by 35°, with a gentle rotation."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[200.0, 0.0, 121.3], [0.0, 199.5, 88.7], [0.0, 0.0, 1.0]])
+    camera = CameraModel(K, [-0.05, 0.01, 0.0005, -0.0003], "radtan", (240, 180))
+    patches = [
+        PlanarPatch.facing_camera(3.0, (1.6, 2.0), (-0.9, 0.0)),
+        PlanarPatch.facing_camera(5.0, (4.0, 4.0), (1.6, 0.0), tilt_deg=35.0),
+    ]
+    points = np.concatenate([p.sample_points(points_per_patch, rng) for p in patches])
+    knots_us = np.linspace(0, 1_000_000, 11).astype(np.int64)
+    s = knots_us / 1e6
+    rotations = exp_so3(np.stack([np.zeros_like(s), 0.02 * s, 0.01 * s], axis=1))
+    translations = np.stack([s - 0.5, 0.05 * np.sin(3.0 * s), np.zeros_like(s)], axis=1)
+    poses = np.tile(np.eye(4), (len(s), 1, 1))
+    poses[:, :3, :3], poses[:, :3, 3] = rotations, translations
+    trajectory = Trajectory(knots_us, poses)
+    T_left_right = np.eye(4)
+    T_left_right[0, 3] = 0.25
+    samples_us = np.arange(0, 1_000_001, 1000, dtype=np.int64)
+    left = simulate_point_events(points, camera, trajectory, samples_us, rng)
+    right = simulate_point_events(points, camera, trajectory.right_multiply(T_left_right), samples_us, rng)
+    return StereoPointSequence(camera, camera, T_left_right, trajectory, left, right, patches)
