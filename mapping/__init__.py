@@ -1,7 +1,7 @@
 """Mapping: DSIs from events and poses, fusion, pixel selection and depth."""
 
 from mapping.depth_from_dsi import ArgmaxDepthConfig, argmax_depth, masked_lower_median, morphological_filter
-from mapping.depth_map import SemiDenseDepth, radius_outlier_mask
+from mapping.depth_map import SemiDenseDepth, point_cloud, radius_outlier_mask
 from mapping.depth_planes import DepthPlanes
 from mapping.dsi import (
     Dsi,
@@ -39,6 +39,7 @@ __all__ = [
     "masked_lower_median",
     "morphological_filter",
     "pixel_filter",
+    "point_cloud",
     "radius_outlier_mask",
     "reference_view_pose",
 ]

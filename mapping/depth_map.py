@@ -69,3 +69,28 @@ def radius_outlier_mask(points: np.ndarray, radius_m: float = 0.05, min_neighbor
         return np.zeros(0, bool)
     counts = cKDTree(points).query_ball_point(points, r=radius_m, return_length=True)
     return counts - 1 >= min_neighbors
+
+
+def point_cloud(
+    depth: SemiDenseDepth, *, frame: str = "world", radius_m: float = 0.05, min_neighbors: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """The depth map as a point cloud with MC-EMVS' radius outlier removal.
+
+    Args:
+        depth: the semi-dense depth map.
+        frame: ``"world"`` or ``"rv"`` (the reference view).
+        radius_m, min_neighbors: keep points with at least min_neighbors others within radius_m
+            (0 neighbours disables the filter).
+
+    Returns:
+        points (N, 3) [m] in the requested frame and their pixels (N, 2) as (u, v).
+    """
+    if frame not in ("world", "rv"):
+        raise InputError(f"point cloud frame must be 'world' or 'rv', got {frame!r}")
+    points, uv = depth.points_rv()
+    if min_neighbors > 0:
+        keep = radius_outlier_mask(points, radius_m, min_neighbors)  # rigid motion keeps distances
+        points, uv = points[keep], uv[keep]
+    if frame == "world":
+        points = transform_points(depth.T_world_rv, points)
+    return points, uv

@@ -31,7 +31,7 @@ from mapping import (
     pixel_filter,
     reference_view_pose,
 )
-from sequences.dsi_files import write_dsi_npy
+from mapping.dsi_files import write_dsi_npy
 from sequences.point_scene import render_depth, two_plane_sequence
 from slam.cli.common import default_run_dir, fresh_output_dir, require_new_output_dir, run_cli
 

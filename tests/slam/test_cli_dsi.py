@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from sequences.dsi_files import read_dsi_npy
+from mapping.dsi_files import read_dsi_npy
 from slam.cli.dsi import main
 
 

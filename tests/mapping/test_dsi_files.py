@@ -6,7 +6,7 @@ import pytest
 from core.errors import InputError
 from geometry.camera import PinholeCamera
 from mapping import DepthPlanes, Dsi, DsiGrid
-from sequences.dsi_files import read_dsi_npy, write_dsi_npy
+from mapping.dsi_files import read_dsi_npy, write_dsi_npy
 
 
 def _dsi(spacing="inverse"):

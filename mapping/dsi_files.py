@@ -5,6 +5,9 @@ inverse-depth build and the nearest (zmin) for its linear build; DERD-Net reads 
 files. Our in-memory layout is always far-first (docs/CONVENTIONS.md), so inverse-depth DSIs are
 written as they are and linear ones are flipped at this boundary. The ``.npy`` holds no geometry;
 the sidecar ``<file>.json`` records it so that our tools can read a DSI back on its own.
+
+Unlike dataset formats (``sequences``), this format lives with the type it stores: the layer below
+mapping cannot know a ``Dsi``.
 """
 
 from __future__ import annotations
