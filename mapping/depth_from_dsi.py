@@ -86,6 +86,8 @@ def masked_lower_median(index: np.ndarray, mask: np.ndarray, size: int) -> np.nd
         mask: (H, W) bool selection.
         size: odd window size.
     """
+    if size < 1 or size % 2 == 0:
+        raise ConfigError(f"median filter size must be odd and >= 1, got {size}")
     if index.shape != mask.shape:
         raise InputError(f"index map {index.shape} and mask {mask.shape} differ in shape")
     out = np.empty(index.shape, np.int16)

@@ -40,8 +40,9 @@ class DepthPlanes:
 
     def __post_init__(self) -> None:
         zmin, zmax, d = float(self.zmin_m), float(self.zmax_m), self.num_planes
-        if not (np.isfinite(zmin) and np.isfinite(zmax)) or zmin <= 0:
-            raise ConfigError(f"zmin_m must be a finite positive depth, got zmin_m={self.zmin_m}")
+        for name, value in (("zmin_m", zmin), ("zmax_m", zmax)):
+            if not np.isfinite(value) or value <= 0:
+                raise ConfigError(f"{name} must be a finite positive depth [m], got {name}={value}")
         if zmin >= zmax:
             raise ConfigError(f"zmin_m must be smaller than zmax_m, got zmin_m={zmin}, zmax_m={zmax}")
         if not isinstance(d, int | np.integer) or not 2 <= d <= MAX_PLANES:

@@ -126,16 +126,16 @@ def _packet_geometry(
     z0 = z[0]
     T_ev_rv = compose(inverse(T_world_ev), grid.T_world_rv)
     R, t = T_ev_rv[:, :3, :3], T_ev_rv[:, :3, 3]
-    # Plane-induced homography RV -> event camera through Z = z0 (normal e3), in pixels.
-    H_inv = z0 * R
-    H_inv[:, :, 2] += t
-    Kv_inv = np.linalg.inv(cam.K)
-    homographies = np.linalg.inv(K_ev @ H_inv @ Kv_inv)
     C = -np.einsum("pji,pj->pi", R, t)  # event camera centre in the RV frame
     cx, cy, cz = C[:, 0:1], C[:, 1:2], C[:, 2:3]
     denom = z[None, :] * (z0 - cz)
     if np.any(np.abs(denom) < 1e-9):
         raise InputError("an event camera centre lies on the far depth plane; increase zmax_m")
+    # Plane-induced homography RV -> event camera through Z = z0 (normal e3), in pixels.
+    H_inv = z0 * R
+    H_inv[:, :, 2] += t
+    Kv_inv = np.linalg.inv(cam.K)
+    homographies = np.linalg.inv(K_ev @ H_inv @ Kv_inv)
     scale = z0 * (z[None, :] - cz) / denom
     shift_x = (z0 - z[None, :]) * (cam.fx * cx + cam.cx * cz) / denom
     shift_y = (z0 - z[None, :]) * (cam.fy * cy + cam.cy * cz) / denom
@@ -237,6 +237,8 @@ def accumulate_multi_camera(
 ) -> list[Dsi]:
     """One DSI per camera, all in the same reference view and grid (fuse them with mapping.fusion)."""
     if len(events_per_camera) != len(cameras):
-        raise InputError(f"got events for {len(events_per_camera)} cameras but {len(cameras)} cameras")
+        raise InputError(
+            f"got events for {len(events_per_camera)} cameras but {len(cameras)} camera model(s)"
+        )
     pairs = zip(events_per_camera, cameras, strict=True)
     return [accumulate_dsi(ev, cam, grid, **kwargs) for ev, cam in pairs]

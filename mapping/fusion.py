@@ -108,7 +108,7 @@ def fuse(volumes: Sequence[np.ndarray], method: FusionMethod = "harmonic") -> np
     if not 1 <= len(volumes) <= 3:
         raise InputError(f"fusion takes the DSIs of 1 to 3 cameras, got {len(volumes)}")
     if len(volumes) == 1:
-        return np.array(volumes[0], dtype=np.float32)
+        return _flat(volumes[0], "u", volumes[0].shape).reshape(volumes[0].shape).copy()
     fused = fuse_two(volumes[0], volumes[1], method)
     if len(volumes) == 3:
         if method in ("min", "max"):
