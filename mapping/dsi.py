@@ -14,7 +14,8 @@ plane.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
 
@@ -151,6 +152,72 @@ def _check_pose_coverage(events: EventArray, trajectory: Trajectory) -> None:
         )
 
 
+@dataclass(frozen=True, eq=False)
+class PlaneTransfer:
+    """Events mapped onto the DSI's far plane Z0, with each packet's per-plane homothety.
+
+    Event e of packet p lands on plane k at ``X = scale[p, k] * x0[e] + shift_x[p, k]`` (same for Y).
+
+    Attributes:
+        x0, y0: (N,) float32 event positions on plane Z0 [virtual px].
+        packet_starts: (P + 1,) int64 first event of each packet, then N.
+        scale, shift_x, shift_y: (P, D) float32.
+    """
+
+    x0: np.ndarray
+    y0: np.ndarray
+    packet_starts: np.ndarray
+    scale: np.ndarray
+    shift_x: np.ndarray
+    shift_y: np.ndarray
+
+
+@contextmanager
+def _numba_threads(num_threads: int | None) -> Iterator[None]:
+    previous = numba.get_num_threads()
+    if num_threads is not None:
+        numba.set_num_threads(max(1, min(num_threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(previous)
+
+
+def transfer_to_reference_plane(
+    events: EventArray,
+    camera: PosedCamera,
+    grid: DsiGrid,
+    packet_size: int = PACKET_SIZE,
+    num_threads: int | None = None,
+) -> PlaneTransfer:
+    """Pose each packet at its middle event and map its undistorted events onto plane Z0.
+
+    The first half of :func:`accumulate_dsi`, exposed for benchmarks and diagnostics; the events
+    must be non-empty and covered by the camera's trajectory.
+    """
+    _check_pose_coverage(events, camera.trajectory)
+    table = camera.undistortion.undistorted_xy
+    starts = _packet_starts(len(events), packet_size)
+    mid = starts[:-1] + (starts[1:] - starts[:-1]) // 2
+    T_world_ev = camera.trajectory.interpolate(events.t_us[mid])
+    homographies, scale, shift_x, shift_y = _packet_geometry(T_world_ev, grid, camera.undistortion.P)
+    x0 = np.empty(len(events), np.float32)
+    y0 = np.empty(len(events), np.float32)
+    with _numba_threads(num_threads):
+        voting_kernels.warp_to_reference_plane(
+            events.x,
+            events.y,
+            np.ascontiguousarray(table[..., 0]).ravel(),
+            np.ascontiguousarray(table[..., 1]).ravel(),
+            events.sensor_wh[0],
+            starts,
+            homographies,
+            x0,
+            y0,
+        )
+    return PlaneTransfer(x0, y0, starts, scale, shift_x, shift_y)
+
+
 def accumulate_dsi(
     events: EventArray,
     camera: PosedCamera,
@@ -198,34 +265,19 @@ def accumulate_dsi(
     if len(events) == 0:
         warnings.warn("empty event window: the DSI has no votes", RuntimeWarning, stacklevel=2)
         return Dsi(votes, grid)
-    _check_pose_coverage(events, camera.trajectory)
 
-    starts = _packet_starts(len(events), packet_size)
-    mid = starts[:-1] + (starts[1:] - starts[:-1]) // 2
-    T_world_ev = camera.trajectory.interpolate(events.t_us[mid])
-    homographies, scale, shift_x, shift_y = _packet_geometry(T_world_ev, grid, camera.undistortion.P)
-
-    previous_threads = numba.get_num_threads()
-    if num_threads is not None:
-        numba.set_num_threads(max(1, min(num_threads, numba.config.NUMBA_NUM_THREADS)))
-    try:
-        x0 = np.empty(len(events), np.float32)
-        y0 = np.empty(len(events), np.float32)
-        voting_kernels.warp_to_reference_plane(
-            events.x,
-            events.y,
-            np.ascontiguousarray(table[..., 0]).ravel(),
-            np.ascontiguousarray(table[..., 1]).ravel(),
-            events.sensor_wh[0],
-            starts,
-            homographies,
-            x0,
-            y0,
+    transfer = transfer_to_reference_plane(events, camera, grid, packet_size, num_threads)
+    kernel = voting_kernels.vote_bilinear if voting == "bilinear" else voting_kernels.vote_nearest
+    with _numba_threads(num_threads):
+        kernel(
+            transfer.x0,
+            transfer.y0,
+            transfer.packet_starts,
+            transfer.scale,
+            transfer.shift_x,
+            transfer.shift_y,
+            votes,
         )
-        kernel = voting_kernels.vote_bilinear if voting == "bilinear" else voting_kernels.vote_nearest
-        kernel(x0, y0, starts, scale, shift_x, shift_y, votes)
-    finally:
-        numba.set_num_threads(previous_threads)
     return Dsi(votes, grid)
 
 

@@ -3,6 +3,13 @@
 The work is Θ(events × planes) scattered read-modify-writes, so the loops are plane-major: each
 thread owns whole planes (no atomics), and a plane (0.36 MB at 346x260, 1.2 MB at 640x480) stays in
 the core's L2 cache while all events stream through it.
+
+Voting runs in two passes per packet and plane: the first computes every event's voxel index and
+weights without touching the volume (branch-free, vectorisable); the second scatters them. Events
+that miss the plane are sent to a padding voxel instead of being skipped, so the scatter loop has no
+branch. Votes go to a private padded plane that is added to the volume at the end. Each voxel still
+receives its votes in event order with the reference's float32 arithmetic, so a DSI built from zero
+is bit-identical to the straightforward loop (benchmarks/bench_dsi.py measures the gain).
 """
 
 from __future__ import annotations
@@ -44,6 +51,14 @@ def warp_to_reference_plane(
             out_y0[e] = (h[1, 0] * u + h[1, 1] * v + h[1, 2]) / w
 
 
+@numba.njit(cache=True)
+def _max_packet_length(packet_starts: np.ndarray) -> int:
+    longest = 0
+    for p in range(packet_starts.shape[0] - 1):
+        longest = max(longest, packet_starts[p + 1] - packet_starts[p])
+    return longest
+
+
 @numba.njit(parallel=True, cache=True)
 def vote_bilinear(
     x0: np.ndarray,
@@ -57,8 +72,9 @@ def vote_bilinear(
     """Add one bilinear vote per event and plane, exactly as EMVS' ``accumulateGridValueAt``.
 
     The event lands at ``X = scale[p, k] * x0 + shift_x[p, k]`` (same for Y) on plane k. A vote is
-    cast only when ``X >= 0, Y >= 0, floor(X) + 1 < W, floor(Y) + 1 < H``, so the last row and column
-    receive weight only from their inner neighbours, as in the reference.
+    cast only when ``X >= 0, Y >= 0, floor(X) + 1 < W, floor(Y) + 1 < H`` (for X >= 0 the last two
+    read ``X < W - 1, Y < H - 1``), so the last row and column receive weight only from their inner
+    neighbours, as in the reference.
 
     Args:
         x0, y0: (N,) float32 event positions on plane Z0 [virtual px].
@@ -68,25 +84,46 @@ def vote_bilinear(
     """
     num_planes, height, width = votes.shape
     num_packets = packet_starts.shape[0] - 1
+    stride = width + 1  # padded row: the +1 and +stride neighbours of any in-bounds base stay inside
+    padding_voxel = height * stride  # first voxel of the two padding rows; absorbs misses
+    longest = _max_packet_length(packet_starts)
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    x_limit = np.float32(width - 1)
+    y_limit = np.float32(height - 1)
     for k in numba.prange(num_planes):
-        plane = votes[k]
+        padded = np.zeros((height + 2) * stride, np.float32)
+        base = np.empty(longest, np.int32)
+        wx = np.empty(longest, np.float32)
+        wy = np.empty(longest, np.float32)
         for p in range(num_packets):
             a = scale[p, k]
             bx = shift_x[p, k]
             by = shift_y[p, k]
-            for e in range(packet_starts[p], packet_starts[p + 1]):
-                fx_ = a * x0[e] + bx
-                fy_ = a * y0[e] + by
-                if fx_ >= 0.0 and fy_ >= 0.0:
-                    ix = np.int64(fx_)
-                    iy = np.int64(fy_)
-                    if ix + 1 < width and iy + 1 < height:
-                        dx = fx_ - np.float32(ix)
-                        dy = fy_ - np.float32(iy)
-                        plane[iy, ix] += (np.float32(1.0) - dx) * (np.float32(1.0) - dy)
-                        plane[iy, ix + 1] += dx * (np.float32(1.0) - dy)
-                        plane[iy + 1, ix] += (np.float32(1.0) - dx) * dy
-                        plane[iy + 1, ix + 1] += dx * dy
+            first = packet_starts[p]
+            n = packet_starts[p + 1] - first
+            for j in range(n):
+                fx_ = a * x0[first + j] + bx
+                fy_ = a * y0[first + j] + by
+                inside = (fx_ >= zero) & (fy_ >= zero) & (fx_ < x_limit) & (fy_ < y_limit)
+                # clamping keeps the float->int conversion defined for misses; it is exact for hits
+                ix = np.int32(min(max(fx_, zero), x_limit))
+                iy = np.int32(min(max(fy_, zero), y_limit))
+                base[j] = iy * stride + ix if inside else padding_voxel
+                wx[j] = fx_ - np.float32(ix)
+                wy[j] = fy_ - np.float32(iy)
+            for j in range(n):
+                i = base[j]
+                dx = wx[j]
+                dy = wy[j]
+                padded[i] += (one - dx) * (one - dy)
+                padded[i + 1] += dx * (one - dy)
+                padded[i + stride] += (one - dx) * dy
+                padded[i + stride + 1] += dx * dy
+        plane = votes[k]
+        for r in range(height):
+            for c in range(width):
+                plane[r, c] += padded[r * stride + c]
 
 
 @numba.njit(parallel=True, cache=True)
@@ -102,18 +139,31 @@ def vote_nearest(
     """Add one vote per event and plane to the nearest voxel (``floor(X + 0.5)``); see vote_bilinear."""
     num_planes, height, width = votes.shape
     num_packets = packet_starts.shape[0] - 1
+    num_voxels = height * width  # index of the extra voxel that absorbs misses
+    longest = _max_packet_length(packet_starts)
     half = np.float32(0.5)
+    zero = np.float32(0.0)
+    x_limit = np.float32(width)
+    y_limit = np.float32(height)
     for k in numba.prange(num_planes):
-        plane = votes[k]
+        flat = np.zeros(num_voxels + 1, np.float32)
+        index = np.empty(longest, np.int32)
         for p in range(num_packets):
             a = scale[p, k]
             bx = shift_x[p, k]
             by = shift_y[p, k]
-            for e in range(packet_starts[p], packet_starts[p + 1]):
-                fx_ = a * x0[e] + bx + half
-                fy_ = a * y0[e] + by + half
-                if fx_ >= 0.0 and fy_ >= 0.0:
-                    ix = np.int64(fx_)
-                    iy = np.int64(fy_)
-                    if ix < width and iy < height:
-                        plane[iy, ix] += np.float32(1.0)
+            first = packet_starts[p]
+            n = packet_starts[p + 1] - first
+            for j in range(n):
+                fx_ = a * x0[first + j] + bx + half
+                fy_ = a * y0[first + j] + by + half
+                inside = (fx_ >= zero) & (fy_ >= zero) & (fx_ < x_limit) & (fy_ < y_limit)
+                ix = np.int32(min(max(fx_, zero), x_limit))
+                iy = np.int32(min(max(fy_, zero), y_limit))
+                index[j] = iy * width + ix if inside else num_voxels
+            for j in range(n):
+                flat[index[j]] += np.float32(1.0)
+        plane = votes[k]
+        for r in range(height):
+            for c in range(width):
+                plane[r, c] += flat[r * width + c]

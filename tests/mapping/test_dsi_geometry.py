@@ -329,10 +329,11 @@ def test_partial_last_packet_is_included_and_posed_at_its_own_middle(setup):
     # Every plane holds all 1124 votes, not only the 1024 of the full packet.
     np.testing.assert_allclose(full.sum(axis=(1, 2), dtype=np.float64), 1124.0, rtol=1e-5)
     # Building the two packets separately (the second one posed at its own middle event 1024 + 50)
-    # and adding them gives the same volume, bit for bit (same order of float32 additions).
+    # and adding them gives the same volume up to float32 rounding (each call sums its votes in a
+    # private plane before adding it to ``out``, so the order of additions differs).
     split = accumulate_dsi(events.slice_count(0, 1024), posed, grid).votes
     accumulate_dsi(events.slice_count(1024, 1124), posed, grid, out=split)
-    np.testing.assert_array_equal(full, split)
+    np.testing.assert_allclose(full, split, rtol=1e-6, atol=1e-5)
 
 
 def test_packet_size_changes_the_pose_per_event(setup):
