@@ -13,12 +13,11 @@ mapping cannot know a ``Dsi``.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from core.atomic import atomic_output
 from core.errors import InputError
 from geometry.camera import PinholeCamera
 from mapping.depth_planes import DepthPlanes
@@ -32,16 +31,9 @@ def sidecar_path(path: Path) -> Path:
 
 
 def _atomic_write(path: Path, write) -> None:
-    """Write through a temporary file in the same folder, so a crash never leaves a partial file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_output(path) as tmp, tmp.open("wb") as f:
+        write(f)
 
 
 def write_dsi_npy(path: str | Path, dsi: Dsi, *, sidecar: bool = True) -> Path:
