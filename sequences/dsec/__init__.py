@@ -7,6 +7,8 @@ Expected layout of one sequence (as unzipped from the DSEC downloads)::
     <seq>/disparity/event/000000.png, 000002.png, ...; <seq>/disparity/timestamps.txt
 
 plus ``<drive>-odometry/pose.bag`` (LiDAR-IMU odometry from tub-rip/dvs_mcemvs) for poses.
+:func:`open_dsec_sequence` opens such a folder (and the toolkit's synthetic sequences, written in the
+same layout with an extra ``groundtruth/`` folder) as a :class:`~sequences.sequence.Sequence`.
 """
 
 from sequences.dsec.calibration import DsecCalibration, load_dsec_calibration
@@ -21,19 +23,23 @@ from sequences.dsec.disparity import (
 )
 from sequences.dsec.events import DsecEventFile, write_dsec_events
 from sequences.dsec.poses import left_camera_trajectory, read_pose_bag, right_camera_trajectory, stamp_to_us
+from sequences.dsec.sequence import DsecEvents, open_dsec_sequence, read_sequence_yaml
 
 __all__ = [
     "DsecCalibration",
     "DsecEventFile",
+    "DsecEvents",
     "depth_to_disparity_rectified",
     "disparity_png_name",
     "disparity_to_depth_unrectified",
     "left_camera_trajectory",
     "load_dsec_calibration",
     "nearest_disparity_index",
+    "open_dsec_sequence",
     "read_disparity_png",
     "read_disparity_timestamps",
     "read_pose_bag",
+    "read_sequence_yaml",
     "right_camera_trajectory",
     "stamp_to_us",
     "write_disparity_png",

@@ -166,6 +166,14 @@ class _YamlTree:
         if not isinstance(self.tree, dict):
             raise InputError(f"{path} is not a yaml mapping; expected the DSEC {what}.")
 
+    def has(self, key: str) -> bool:
+        node: Any = self.tree
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                return False
+            node = node[part]
+        return True
+
     def get(self, key: str) -> Any:
         node: Any = self.tree
         for part in key.split("."):
@@ -222,7 +230,9 @@ def _intrinsic_matrix(fx_fy_cx_cy: np.ndarray) -> np.ndarray:
 
 def _camera(tree: _YamlTree, cam: str) -> CameraModel:
     base = f"intrinsics.{cam}"
-    name = str(tree.get(f"{base}.distortion_model"))
+    # Official DSEC files always say radtan; synthetic rigs (e.g. MVSEC-like fisheye) may say equidistant
+    key = f"{base}.distortion_model"
+    name = str(tree.get(key)) if tree.has(key) else "radtan"
     if name not in _MODELS:
         raise InputError(f"{tree.path}: '{base}.distortion_model' is {name!r}; supported: {sorted(_MODELS)}.")
     K = _intrinsic_matrix(tree.vector(f"{base}.camera_matrix", (4,)))
@@ -246,6 +256,10 @@ def load_dsec_calibration(
             :attr:`DsecCalibration.T_lidar_left` raises. Its ``calibration_details`` (e.g.
             ``temporal_offset_us``) describe how the calibration was estimated and are not applied:
             MC-EMVS and ES-PTAM use the pose stamps as they are.
+
+    A camera's ``distortion_model`` may be ``radtan`` (``plumb_bob``), ``equidistant`` or ``none``;
+    when the key is absent it is ``radtan``, as in every official DSEC file. This lets synthetic rigs
+    with fisheye lenses (MVSEC-like) be stored in the same format.
 
     Raises:
         InputError: a file is missing or unparsable, or a key is missing or malformed; the message

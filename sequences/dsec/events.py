@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import operator
 import os
+import re
+from contextlib import ExitStack
 from pathlib import Path
 
 import h5py
@@ -32,17 +34,25 @@ _LAYOUT = (
     "<seq>_events_left.zip / <seq>_events_right.zip"
 )
 _EVENT_DATASETS = ("events/x", "events/y", "events/p", "events/t")
+_EVENT_DTYPES = (np.uint16, np.uint16, np.uint8, np.uint32)
 _REQUIRED = (*_EVENT_DATASETS, "ms_to_idx", "t_offset")
 _MAX_T_REL = np.iinfo(np.uint32).max
 _DEFAULT_CHUNK = 1 << 16
 
 
+# What HDF5 says when a dataset's filter is not registered: it then searches its plugin folder,
+# e.g. "can't open directory (/usr/local/lib/plugin)" (HDF5 2.0), "can't open directory:
+# /usr/local/hdf5/lib/plugin" (1.10-1.14), or "required filter 'blosc' is not registered"
+_MISSING_FILTER = re.compile(r"plugin|required filter|not registered|can't open directory", re.IGNORECASE)
+
+
 def _decode_error(path: Path, name: str, exc: Exception) -> InputError:
     """Explain a failed dataset read: a missing Blosc plugin, or a damaged file."""
-    if not h5py.h5z.filter_avail(_BLOSC_FILTER_ID):
+    if not h5py.h5z.filter_avail(_BLOSC_FILTER_ID) or _MISSING_FILTER.search(str(exc)):
         return InputError(
             f"{path}: cannot decompress '{name}' ({exc}). DSEC events are Blosc/ZSTD compressed (HDF5 "
-            "filter 32001): run `pip install hdf5plugin` and `import hdf5plugin` before reading with h5py."
+            "filter 32001), which h5py reads only with the hdf5plugin package: run `pip install "
+            "hdf5plugin` and `import hdf5plugin` before reading with h5py."
         )
     return InputError(
         f"{path}: reading '{name}' failed ({exc}); the file is truncated or corrupt. Download or "
@@ -232,14 +242,17 @@ def _blosc_zstd(clevel: int) -> dict:
     return dict(hdf5plugin.Blosc(cname="zstd", clevel=clevel, shuffle=hdf5plugin.Blosc.SHUFFLE))
 
 
-def _create(f: h5py.File, name: str, data: np.ndarray, chunk: int, compression: dict) -> None:
-    """A chunked, compressed 1-D dataset (an empty one needs a resizable shape to be chunked)."""
+def _create(
+    f: h5py.File, name: str, data: np.ndarray, chunk: int, compression: dict, resizable: bool = False
+) -> h5py.Dataset:
+    """A chunked, compressed 1-D dataset; ``resizable`` (or empty ``data``) makes it growable."""
     n = len(data)
-    f.create_dataset(
+    grow = resizable or n == 0
+    return f.create_dataset(
         name,
         data=data,
-        chunks=(min(chunk, max(n, 1)),),
-        maxshape=(None,) if n == 0 else (n,),
+        chunks=(chunk if grow else min(chunk, n),),
+        maxshape=(None,) if grow else (n,),
         **compression,
     )
 
@@ -253,6 +266,184 @@ def ms_to_idx_table(t_rel_us: np.ndarray) -> np.ndarray:
     return np.searchsorted(t_rel_us, ms, side="left").astype(np.uint64)
 
 
+class _Abort(Exception):
+    """Thrown into the atomic-output context to discard the temporary file."""
+
+
+class DsecEventWriter:
+    """Write a DSEC ``events.h5`` block by block, in memory bounded by the block size, atomically.
+
+    ``with DsecEventWriter(path, t_offset_us) as w: w.append(block)`` for consecutive time-sorted
+    :class:`EventArray` blocks. The datasets grow as blocks arrive; ``/ms_to_idx`` is built
+    incrementally (a few bytes per millisecond of recording) and written, with ``/t_offset``, at
+    :meth:`close`. Whole HDF5 chunks are compressed as soon as they fill, so the file is
+    byte-for-byte the same however the events are split into blocks, and the same as
+    :func:`write_dsec_events` of all events at once.
+
+    The events go to a temporary file next to ``path`` that replaces ``path`` only on a successful
+    :meth:`close` (the end of a ``with`` block without an exception); :meth:`abort`, or an exception
+    inside the ``with`` block, removes it and leaves ``path`` untouched.
+
+    Args:
+        path: output file; its folder must exist.
+        t_offset_us: stored as ``/t_offset`` [µs]; every ``t_us - t_offset_us`` must fit uint32
+            (0 .. ~71.6 min).
+        clevel: Blosc ZSTD level (1-9).
+        chunk_events: HDF5 chunk length (events) of ``/events/*``.
+
+    Raises:
+        InputError: ``t_offset_us`` is not an integer, ``chunk_events`` < 1, or the folder is missing.
+    """
+
+    _SLICE_EVENTS = 1 << 20  # converted and compressed per step, bounding the temporaries
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        t_offset_us: int,
+        clevel: int = 5,
+        chunk_events: int = _DEFAULT_CHUNK,
+    ) -> None:
+        self.path = Path(path)
+        try:
+            self._t_offset = operator.index(t_offset_us)
+        except TypeError as exc:
+            raise InputError(f"t_offset_us must be an integer number of µs, got {t_offset_us!r}") from exc
+        self._chunk = operator.index(chunk_events)
+        if self._chunk < 1:
+            raise InputError(f"chunk_events must be >= 1, got {chunk_events}")
+        self._compression = _blosc_zstd(clevel)
+        self._n = 0  # events appended
+        self._last_rel = 0  # relative time [µs] of the last appended event
+        self._ms_parts: list[np.ndarray] = []  # ms_to_idx entries, in order
+        self._n_ms = 0  # ms_to_idx entries so far: floor(last_rel / 1000) + 1 once events exist
+        # Per dataset, the < chunk_events events not yet written
+        self._pending = {
+            name: np.empty(0, dtype) for name, dtype in zip(_EVENT_DATASETS, _EVENT_DTYPES, strict=True)
+        }
+        self._stack = ExitStack()
+        tmp = self._stack.enter_context(atomic_output(self.path))
+        try:
+            self._file = self._stack.enter_context(h5py.File(tmp, "w"))
+            self._dsets = {
+                name: _create(self._file, name, empty, self._chunk, self._compression, resizable=True)
+                for name, empty in self._pending.items()
+            }
+        except BaseException:
+            self._discard()
+            raise
+        self._open = True
+
+    @property
+    def num_events(self) -> int:
+        """Events appended so far."""
+        return self._n
+
+    def __enter__(self) -> DsecEventWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    def __repr__(self) -> str:
+        state = "open" if self._open else "closed"
+        return f"DsecEventWriter({str(self.path)!r}, {self._n} events, {state})"
+
+    def append(self, events: EventArray) -> None:
+        """Append ``events`` (absolute ``t_us`` [µs]); their first time must not precede the last one
+        appended. An empty block is a no-op.
+
+        Raises:
+            InputError: the writer is closed, ``events`` is not an EventArray, a time lies before the
+                previous block's last event, or ``t_us - t_offset_us`` leaves uint32. The file is then
+                still open; the caller's ``with`` block decides whether to keep what was written.
+        """
+        if not self._open:
+            raise InputError(f"DsecEventWriter for {self.path} is closed; append inside its `with` block.")
+        if not isinstance(events, EventArray):
+            raise InputError(f"append() takes an EventArray, got {type(events).__name__}.")
+        if not len(events):
+            return
+        t_us, offset = events.t_us, np.int64(self._t_offset)
+        first, last = int(t_us[0]) - self._t_offset, int(t_us[-1]) - self._t_offset
+        if first < 0 or last > _MAX_T_REL:
+            raise InputError(
+                f"Cannot write {self.path}: event times relative to t_offset_us = {self._t_offset} span "
+                f"[{first}, {last}] µs, outside uint32 [0, {_MAX_T_REL}]. Choose t_offset_us <= the first "
+                "event's time and split recordings longer than 71 minutes."
+            )
+        if self._n and first < self._last_rel:
+            raise InputError(
+                f"Cannot write {self.path}: the block starts at {first + self._t_offset} µs, before the "
+                f"previous block's last event at {self._last_rel + self._t_offset} µs; append blocks in "
+                "time order."
+            )
+        # ms_to_idx[ms] for the milliseconds first reached by this block: n_ms * 1000 > the previous
+        # block's last time, so the first event at or after ms * 1000 lies in this block
+        ms_us = np.arange(self._n_ms, last // 1000 + 1, dtype=np.int64) * 1000 + offset
+        self._ms_parts.append((self._n + np.searchsorted(t_us, ms_us, side="left")).astype(np.uint64))
+        self._n_ms = last // 1000 + 1
+        for i in range(0, len(t_us), self._SLICE_EVENTS):
+            sl = slice(i, i + self._SLICE_EVENTS)
+            self._push(
+                {
+                    "events/x": events.x[sl],
+                    "events/y": events.y[sl],
+                    "events/p": (events.p[sl] > 0).astype(np.uint8),
+                    "events/t": (t_us[sl] - offset).astype(np.uint32),
+                }
+            )
+        self._n += len(t_us)
+        self._last_rel = last
+
+    def _push(self, columns: dict[str, np.ndarray]) -> None:
+        """Write the whole chunks of pending + ``columns``; keep the rest (< one chunk) pending."""
+        for name, data in columns.items():
+            buf = np.concatenate([self._pending[name], data]) if len(self._pending[name]) else data
+            whole = len(buf) // self._chunk * self._chunk
+            if whole:
+                self._write(name, buf[:whole])
+            self._pending[name] = buf[whole:].copy()
+
+    def _write(self, name: str, data: np.ndarray) -> None:
+        dset = self._dsets[name]
+        n0 = dset.shape[0]
+        dset.resize((n0 + len(data),))
+        dset[n0:] = data
+
+    def close(self) -> None:
+        """Write the last partial chunk, ``/ms_to_idx`` and ``/t_offset``, then move the file to ``path``.
+
+        Closing twice is a no-op.
+        """
+        if not self._open:
+            return
+        try:
+            for name, data in self._pending.items():
+                if len(data):
+                    self._write(name, data)
+            ms_to_idx = np.concatenate(self._ms_parts) if self._ms_parts else np.zeros(0, np.uint64)
+            _create(self._file, "ms_to_idx", ms_to_idx, self._chunk, self._compression)
+            self._file.create_dataset("t_offset", data=np.int64(self._t_offset))
+        except BaseException:
+            self._discard()
+            raise
+        self._open = False
+        self._stack.close()  # closes the HDF5 file, then renames it onto path
+
+    def abort(self) -> None:
+        """Discard the temporary file; ``path`` keeps what it held before. A no-op once closed."""
+        if self._open:
+            self._discard()
+
+    def _discard(self) -> None:
+        self._open = False
+        self._stack.__exit__(_Abort, _Abort(), None)
+
+
 def write_dsec_events(
     path: str | os.PathLike,
     events: EventArray,
@@ -261,6 +452,10 @@ def write_dsec_events(
     chunk_events: int = _DEFAULT_CHUNK,
 ) -> None:
     """Write ``events`` as a DSEC ``events.h5`` (layout in the module docstring), atomically.
+
+    The same file as one :meth:`DsecEventWriter.append` of all events, which converts and compresses
+    them in steps of 2^20 events: the temporary memory on top of ``events`` is a few tens of MiB
+    whatever N. Use :class:`DsecEventWriter` for recordings that do not fit in memory at once.
 
     Args:
         path: output file; written to a temporary file first and renamed, so a failure never
@@ -274,27 +469,5 @@ def write_dsec_events(
     Raises:
         InputError: a relative time does not fit uint32, or the folder does not exist.
     """
-    path = Path(path)
-    try:
-        t_offset_us = operator.index(t_offset_us)
-    except TypeError as exc:
-        raise InputError(f"t_offset_us must be an integer number of µs, got {t_offset_us!r}") from exc
-    rel = events.t_us - np.int64(t_offset_us)
-    if len(rel) and (rel[0] < 0 or rel[-1] > _MAX_T_REL):
-        raise InputError(
-            f"Cannot write {path}: event times relative to t_offset_us = {t_offset_us} span "
-            f"[{int(rel[0])}, {int(rel[-1])}] µs, outside uint32 [0, {_MAX_T_REL}]. Choose t_offset_us <= "
-            "the first event's time and split recordings longer than 71 minutes."
-        )
-    compression = _blosc_zstd(clevel)
-    columns = {
-        "events/x": events.x,
-        "events/y": events.y,
-        "events/p": (events.p > 0).astype(np.uint8),
-        "events/t": rel.astype(np.uint32),
-        "ms_to_idx": ms_to_idx_table(rel),
-    }
-    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
-        for name, data in columns.items():
-            _create(f, name, data, chunk_events, compression)
-        f.create_dataset("t_offset", data=np.int64(t_offset_us))
+    with DsecEventWriter(path, t_offset_us, clevel=clevel, chunk_events=chunk_events) as writer:
+        writer.append(events)

@@ -63,6 +63,12 @@ class _Hdf5File:
     def __exit__(self, *exc_info) -> None:
         self.close()
 
+    def has_dataset(self, name: str) -> bool:
+        """Whether the file holds a dataset ``name`` (e.g. ``davis/right/events``); shape not checked."""
+        if not self._file.id.valid:
+            raise InputError(f"{self.path} has been closed; read inside its `with` block.")
+        return isinstance(self._file.get(name), h5py.Dataset)
+
     def _dataset(self, name: str, ndim: int, trailing: tuple[int, ...] = ()) -> h5py.Dataset:
         if not self._file.id.valid:
             raise InputError(f"{self.path} has been closed; read inside its `with` block.")

@@ -3,6 +3,9 @@
 ``slam-dsi --demo`` runs the whole mapping core on a built-in scene of known geometry (a stereo rig
 passing a fronto-parallel and a slanted textured patch) and writes what it produced next to the
 ground truth, so a newcomer sees the core work in a minute.
+
+``slam-dsi --sequence NAME`` builds the protocol's window DSIs of a registered sequence (synthetic,
+DSEC or MVSEC) or of a folder in the DSEC layout, and compares the argmax depth with the ground truth.
 """
 
 from __future__ import annotations
@@ -44,21 +47,40 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         description="Build Disparity Space Images (EMVS / MC-EMVS ray densities) and their argmax depth.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--demo", action="store_true", help="run on the built-in two-plane stereo scene")
-    parser.add_argument(
-        "--out", type=Path, default=None, help="output folder (default: runs/dsi_demo/<time>)"
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--demo", action="store_true", help="run on the built-in two-plane stereo scene")
+    source.add_argument(
+        "--sequence", help="a registered sequence (see slam-data list) or a folder in the DSEC layout"
     )
-    parser.add_argument("--num-planes", type=int, default=50, help="number of depth planes D")
-    parser.add_argument("--zmin", type=float, default=2.0, help="nearest depth [m]")
-    parser.add_argument("--zmax", type=float, default=12.0, help="farthest depth [m]")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output folder (default: runs/<dsi_demo|sequence>/<time>)"
+    )
+    parser.add_argument("--num-planes", type=int, default=None, help="D (default: 50 demo, 100 sequences)")
+    parser.add_argument(
+        "--zmin", type=float, default=None, help="nearest depth [m] (default: 2 demo, protocol)"
+    )
+    parser.add_argument(
+        "--zmax", type=float, default=None, help="farthest depth [m] (default: 12 demo, protocol)"
+    )
     parser.add_argument(
         "--voting", choices=["bilinear", "nearest"], default="bilinear", help="vote splatting"
     )
     parser.add_argument("--filter", choices=["orig", "denser"], default="orig", help="pixel filter preset")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed")
+    parser.add_argument("--seed", type=int, default=0, help="scene seed (demo)")
+    parser.add_argument(
+        "--time",
+        type=float,
+        default=None,
+        help="sequence: reference time T [s on the sequence clock]; the window ends at T (DSEC) or is "
+        "centred on it (MVSEC) (default: the first full window)",
+    )
+    parser.add_argument("--count", type=int, default=1, help="sequence: consecutive windows from --time")
+    parser.add_argument("--monocular", action="store_true", help="sequence: left camera only")
+    parser.add_argument("--data-root", type=Path, help="sequence: folder with real datasets ($DSEC_ROOT)")
+    parser.add_argument("--poses", type=Path, help="sequence: TUM file or LiDAR-IMU odometry bag")
     args = parser.parse_args(argv)
-    if not args.demo:
-        parser.error("only --demo is available so far: slam-dsi --demo [--out DIR]")
+    if args.count < 1:
+        parser.error("--count must be >= 1")
     return args
 
 
@@ -84,7 +106,9 @@ def overview_panel(tiles: dict[str, np.ndarray]) -> np.ndarray:
 def run_demo(args: argparse.Namespace) -> int:
     out = args.out or default_run_dir(Path("runs"), "dsi_demo")
     require_new_output_dir(out)
-    planes = DepthPlanes(args.zmin, args.zmax, args.num_planes)  # validate before any work
+    zmin = 2.0 if args.zmin is None else args.zmin
+    zmax = 12.0 if args.zmax is None else args.zmax
+    planes = DepthPlanes(zmin, zmax, args.num_planes or 50)  # validate before any work
     steps = tqdm(total=5, desc="slam-dsi demo", unit="step")
     steps.set_postfix_str("simulating events")
     seq = two_plane_sequence(seed=args.seed)
@@ -133,8 +157,8 @@ def run_demo(args: argparse.Namespace) -> int:
         stereo = depths["stereo"]
         conf = stereo.confidence
         images = {
-            "depth_colored.png": colorize_inverse_depth(stereo.depth_m, args.zmin, args.zmax),
-            "depth_gt_colored.png": colorize_inverse_depth(gt, args.zmin, args.zmax),
+            "depth_colored.png": colorize_inverse_depth(stereo.depth_m, zmin, zmax),
+            "depth_gt_colored.png": colorize_inverse_depth(gt, zmin, zmax),
             "confidence.png": np.around(255 * conf / max(float(conf.max()), 1e-12)).astype(np.uint8),
             "selection_mask.png": (stereo.mask * 255).astype(np.uint8),
         }
@@ -163,7 +187,12 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    return run_demo(parse_args(argv))
+    args = parse_args(argv)
+    if args.demo:
+        return run_demo(args)
+    from slam.cli.dsi_sequence import run_sequence
+
+    return run_sequence(args)
 
 
 def main(argv: list[str] | None = None) -> int:

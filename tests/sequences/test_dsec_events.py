@@ -1,3 +1,5 @@
+import itertools
+
 import h5py
 import hdf5plugin
 import numpy as np
@@ -6,7 +8,7 @@ import pytest
 from core.errors import InputError
 from events import EventArray
 from sequences.dsec import DsecEventFile, write_dsec_events
-from sequences.dsec.events import ms_to_idx_table
+from sequences.dsec.events import DsecEventWriter, ms_to_idx_table
 
 T_OFFSET_US = 36_470_599_680
 SENSOR_WH = (640, 480)
@@ -244,3 +246,149 @@ def test_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         write_dsec_events(path, events, events.start_us)
     assert list(tmp_path.iterdir()) == []
+
+
+def _datasets(path):
+    """name -> (dtype, shape, chunks, filters, values, raw bytes of every stored chunk)."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        for name in ("events/x", "events/y", "events/p", "events/t", "ms_to_idx", "t_offset"):
+            d = f[name]
+            chunks = (
+                []
+                if d.chunks is None
+                else [
+                    d.id.read_direct_chunk(d.id.get_chunk_info(i).chunk_offset)[1]
+                    for i in range(d.id.get_num_chunks())
+                ]
+            )
+            out[name] = (d.dtype, d.shape, d.chunks, d._filters, d[()], chunks)
+    return out
+
+
+def assert_same_files(a, b):
+    da, db = _datasets(a), _datasets(b)
+    assert da.keys() == db.keys()
+    for name in da:
+        (dt_a, sh_a, ch_a, fi_a, v_a, raw_a), (dt_b, sh_b, ch_b, fi_b, v_b, raw_b) = da[name], db[name]
+        assert (dt_a, sh_a, ch_a, fi_a) == (dt_b, sh_b, ch_b, fi_b), name
+        np.testing.assert_array_equal(v_a, v_b, err_msg=name)
+        assert raw_a == raw_b, f"{name}: compressed chunks differ"
+
+
+def _blocks(events, cuts):
+    edges = [0, *sorted(cuts), len(events)]
+    return [events.slice_count(a, b) for a, b in itertools.pairwise(edges)]
+
+
+def test_streamed_blocks_give_the_one_shot_file(tmp_path, monkeypatch):
+    events = synthetic_events(np.random.default_rng(5), n=30_000)
+    one_shot = tmp_path / "one_shot.h5"
+    write_dsec_events(one_shot, events, T_OFFSET_US, chunk_events=1000)
+    t = events.t_us
+    burst = len(events) // 3 + 100  # inside the 500 events with one stamp
+    ms_edge = int(np.searchsorted(t, (t[5000] // 1000 + 1) * 1000))  # first event of a millisecond
+    gap = int(np.searchsorted(t, T_OFFSET_US + 220_000))  # first event after 20 empty ms
+    rng = np.random.default_rng(0)
+    splits = {
+        "random": rng.integers(0, len(events), 40).tolist(),
+        "edges": [0, 0, 1, 999, 1000, 1001, burst, burst, ms_edge, gap, len(events) - 1, len(events)],
+        "chunk_aligned": list(range(0, len(events), 1000)),
+    }
+    # Small conversion steps, so that one block is also split inside append()
+    monkeypatch.setattr(DsecEventWriter, "_SLICE_EVENTS", 1536)
+    for label, cuts in splits.items():
+        streamed = tmp_path / f"{label}.h5"
+        with DsecEventWriter(streamed, T_OFFSET_US, chunk_events=1000) as writer:
+            for block in _blocks(events, cuts):
+                writer.append(block)
+            assert writer.num_events == len(events)
+        assert_same_files(one_shot, streamed)
+        with DsecEventFile(streamed) as f:
+            assert_same_events(f.read(0, 2**62), events)
+
+
+def test_streamed_empty_recording_matches_one_shot(tmp_path):
+    write_dsec_events(tmp_path / "a.h5", EventArray.empty(SENSOR_WH), T_OFFSET_US)
+    with DsecEventWriter(tmp_path / "b.h5", T_OFFSET_US) as writer:
+        writer.append(EventArray.empty(SENSOR_WH))
+    assert_same_files(tmp_path / "a.h5", tmp_path / "b.h5")
+
+
+def test_writer_rejects_blocks_out_of_order_and_keeps_no_file(tmp_path):
+    events = synthetic_events(np.random.default_rng(3), n=2000)
+    path = tmp_path / "events.h5"
+    with pytest.raises(InputError, match=r"events\.h5: the block starts at \d+ µs, before the previous"):
+        with DsecEventWriter(path, T_OFFSET_US) as writer:
+            writer.append(events.slice_count(1000, 2000))
+            writer.append(events.slice_count(0, 1000))
+    assert list(tmp_path.iterdir()) == []
+    # Equal stamps across a block boundary are in order
+    with DsecEventWriter(path, T_OFFSET_US) as writer:
+        writer.append(events.slice_count(0, len(events) // 3 + 10))
+        writer.append(events.slice_count(len(events) // 3 + 10, len(events)))
+    with DsecEventFile(path) as f:
+        assert f.num_events == len(events)
+
+
+def test_writer_abort_and_use_after_close(tmp_path):
+    events = synthetic_events(np.random.default_rng(3), n=500)
+    path = tmp_path / "events.h5"
+    path.write_bytes(b"old")
+    writer = DsecEventWriter(path, T_OFFSET_US)
+    writer.append(events)
+    writer.abort()
+    assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["events.h5"]
+    with pytest.raises(InputError, match="closed"):
+        writer.append(events)
+    writer = DsecEventWriter(path, T_OFFSET_US)
+    writer.append(events)
+    writer.close()
+    writer.close()  # a no-op
+    with pytest.raises(InputError, match="closed"):
+        writer.append(events)
+    with pytest.raises(InputError, match="takes an EventArray"):
+        DsecEventWriter(tmp_path / "x.h5", T_OFFSET_US).append(events.t_us)
+    with pytest.raises(InputError, match=r"folder .*missing does not exist"):
+        DsecEventWriter(tmp_path / "missing" / "events.h5", T_OFFSET_US)
+    with pytest.raises(InputError, match="chunk_events"):
+        DsecEventWriter(tmp_path / "y.h5", T_OFFSET_US, chunk_events=0)
+
+
+def test_blosc_plugin_error_on_read_says_import_hdf5plugin(written, monkeypatch):
+    """h5py with the filter registered but its read failing as without hdf5plugin (HDF5 searching its
+    plugin folder), for the messages of several HDF5 versions."""
+    path, events = written
+    messages = [
+        "Can't synchronously read data (can't open directory (/usr/local/lib/plugin). Please verify its "
+        "existence)",
+        "Can't read data (can't open directory: /usr/local/hdf5/lib/plugin)",
+        "Can't read data (required filter 'blosc' is not registered)",
+    ]
+    hint = r"`pip install hdf5plugin`.*`import hdf5plugin`"
+    with DsecEventFile(path) as f:
+        for message in messages:
+
+            def fail(self, index, *args, message=message):
+                raise OSError(message)
+
+            with monkeypatch.context() as m:
+                m.setattr(h5py.Dataset, "__getitem__", fail)
+                with pytest.raises(
+                    InputError, match=rf"events\.h5: cannot decompress '(ms_to_idx|events/t)'.*{hint}"
+                ):
+                    f.read(events.start_us, events.start_us + 200_000)
+                with pytest.raises(InputError, match=r"events\.h5: cannot decompress 't_offset'"):
+                    DsecEventFile(path)
+        assert len(f.read(events.start_us, events.start_us + 200_000)) > 0
+
+
+def test_truncated_written_file_at_several_lengths(written, tmp_path):
+    path, _ = written
+    data = path.read_bytes()
+    for fraction in (0.05, 0.5, 0.99):
+        cut = tmp_path / f"cut_{fraction}.h5"
+        cut.write_bytes(data[: int(len(data) * fraction)])
+        with pytest.raises(InputError, match=rf"cut_{fraction}\.h5.*truncated"):
+            with DsecEventFile(cut) as f:
+                f.read(0, 2**62)

@@ -1,0 +1,162 @@
+"""Sequences by name: the built-in synthetic ones (generated on demand into a cache) and real drives.
+
+Synthetic sequences are cached under ``$DERD_SLAM_CACHE`` (default ``$XDG_CACHE_HOME/derd-slam`` or
+``~/.cache/derd-slam``) in ``synthetic/<name>-<key>``, where the key hashes the full generation spec
+and the generator version, so changing either regenerates instead of reusing stale data.
+
+Real data live where the user unpacked them: DSEC drives under ``--data-root`` or ``$DSEC_ROOT``
+(``<root>/zurich_city_04_a/...``), MVSEC under ``$MVSEC_ROOT``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from core.errors import InputError
+from sequences.sequence import Sequence
+from sequences.synthetic.generate import GENERATOR_VERSION, SyntheticSequenceSpec, generate_synthetic_sequence
+
+DEFAULT_SEQUENCE = "synthetic_street"
+
+_STREET = {
+    "scene": "street",
+    "camera_preset": "dsec_zurich_city_04",
+    "protocol": "dsec",
+    "gt_max_depth_m": 100.0,
+}
+_ROOM = {"scene": "room", "camera_preset": "mvsec_indoor_flying", "protocol": "mvsec"}
+
+SYNTHETIC: dict[str, SyntheticSequenceSpec] = {
+    # The embedded default: a DSEC-like drive with the zurich_city_04 stereo calibration.
+    "synthetic_street": SyntheticSequenceSpec(**_STREET, duration_s=10.0, seed=0),
+    # Training data: other seeds give other street layouts and drives.
+    **{
+        f"synthetic_street_train{i}": SyntheticSequenceSpec(**_STREET, duration_s=10.0, seed=100 + i)
+        for i in (1, 2, 3)
+    },
+    "synthetic_room": SyntheticSequenceSpec(**_ROOM, duration_s=10.0, seed=0),
+    **{
+        f"synthetic_room_train{i}": SyntheticSequenceSpec(**_ROOM, duration_s=10.0, seed=100 + i)
+        for i in (1, 2)
+    },
+    # Tiny versions for tests and quick looks (quarter / half resolution, under a second).
+    "synthetic_street_tiny": SyntheticSequenceSpec(**_STREET, duration_s=0.6, seed=0, resolution_scale=0.25),
+    "synthetic_room_tiny": SyntheticSequenceSpec(**_ROOM, duration_s=1.2, seed=0, resolution_scale=0.5),
+}
+
+DSEC_DRIVES = {"zurich_city_04a": "zurich_city_04_a"}
+MVSEC_SEQUENCES = ("indoor_flying1", "indoor_flying2", "indoor_flying3")
+
+
+@dataclass(frozen=True)
+class SequenceInfo:
+    name: str
+    kind: str  # "synthetic", "dsec" or "mvsec"
+    description: str
+
+
+def available_sequences() -> list[SequenceInfo]:
+    """Every registered name with a one-line description."""
+    out = []
+    for name, spec in SYNTHETIC.items():
+        desc = (
+            f"{spec.scene} scene, {spec.camera_preset} cameras x{spec.resolution_scale:g}, "
+            f"{spec.duration_s:g} s, seed {spec.seed} ({spec.protocol} protocol)"
+        )
+        out.append(SequenceInfo(name, "synthetic", desc))
+    for name, folder in DSEC_DRIVES.items():
+        out.append(
+            SequenceInfo(name, "dsec", f"DSEC {folder} (needs $DSEC_ROOT or --data-root, and --poses)")
+        )
+    for name in MVSEC_SEQUENCES:
+        out.append(SequenceInfo(name, "mvsec", f"MVSEC {name} (needs $MVSEC_ROOT or --data-root)"))
+    return out
+
+
+def cache_root() -> Path:
+    """The toolkit's cache folder (see the module docstring)."""
+    if os.environ.get("DERD_SLAM_CACHE"):
+        return Path(os.environ["DERD_SLAM_CACHE"]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base).expanduser() / "derd-slam"
+
+
+def spec_key(spec: SyntheticSequenceSpec) -> str:
+    """A short hash of everything that determines the generated data."""
+    blob = json.dumps({"version": GENERATOR_VERSION, **spec.to_dict()}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def synthetic_path(name: str) -> Path:
+    """Where the synthetic sequence ``name`` is (or will be) cached."""
+    return cache_root() / "synthetic" / f"{name}-{spec_key(_synthetic_spec(name))}"
+
+
+def _synthetic_spec(name: str) -> SyntheticSequenceSpec:
+    if name not in SYNTHETIC:
+        raise InputError(f"unknown synthetic sequence {name!r}; known: {', '.join(SYNTHETIC)}")
+    return SYNTHETIC[name]
+
+
+def ensure_synthetic(name: str, *, progress: bool = True) -> Path:
+    """The cached folder of ``name``, generated first if it is not there yet."""
+    path = synthetic_path(name)
+    if not path.is_dir():
+        generate_synthetic_sequence(_synthetic_spec(name), path, name=name, progress=progress)
+    return path
+
+
+def _data_root(data_root: str | Path | None, env: str, name: str) -> Path:
+    root = data_root if data_root is not None else os.environ.get(env)
+    if not root:
+        raise InputError(
+            f"{name} is real data: pass --data-root DIR or set ${env} to the folder that holds it"
+        )
+    root = Path(root).expanduser()
+    if not root.is_dir():
+        raise InputError(f"data root {root} (for {name}) is not a folder")
+    return root
+
+
+def open_sequence(
+    name: str,
+    *,
+    data_root: str | Path | None = None,
+    poses: str | Path | None = None,
+    progress: bool = True,
+) -> Sequence:
+    """Open a registered sequence (synthetic ones are generated on first use), or a DSEC-layout folder.
+
+    Args:
+        name: a registered name (see :func:`available_sequences`) or the path of a folder in the DSEC
+            layout (e.g. one written by ``slam-data generate``).
+        data_root: folder holding real datasets (default ``$DSEC_ROOT`` / ``$MVSEC_ROOT``).
+        poses: TUM file or LiDAR-IMU odometry bag with the poses (DSEC; overrides ground truth).
+        progress: show progress bars while generating.
+    """
+    from sequences.dsec.sequence import open_dsec_sequence
+
+    if name in SYNTHETIC:
+        return open_dsec_sequence(ensure_synthetic(name, progress=progress), poses=poses, name=name)
+    if name in DSEC_DRIVES:
+        root = _data_root(data_root, "DSEC_ROOT", name)
+        folder = root / DSEC_DRIVES[name]
+        if not folder.is_dir():
+            raise InputError(f"{folder} not found: unpack DSEC's {DSEC_DRIVES[name]} downloads there")
+        return open_dsec_sequence(folder, poses=poses, name=name)
+    if name in MVSEC_SEQUENCES:
+        from sequences.mvsec.sequence import open_mvsec_sequence
+
+        root = _data_root(data_root, "MVSEC_ROOT", name)
+        data, gt = root / f"{name}_data.hdf5", root / f"{name}_gt.hdf5"
+        camchain = root / "camchain-imucam-indoor_flying.yaml"
+        return open_mvsec_sequence(data, gt, camchain, name=name)
+    folder = Path(name).expanduser()
+    if folder.is_dir():
+        return open_dsec_sequence(folder, poses=poses)
+    known = ", ".join(s.name for s in available_sequences())
+    raise InputError(f"unknown sequence {name!r}: use one of {known}, or a folder in the DSEC layout")

@@ -1,0 +1,70 @@
+"""Window DSIs of a simulated sequence: argmax depth agrees with the simulator's ground truth, and
+wrong poses visibly break it (so the events, poses, calibration and GT on disk are consistent)."""
+
+import numpy as np
+import pytest
+
+from core.errors import ConfigError
+from geometry.trajectory import Trajectory
+from mapping import ArgmaxDepthConfig, argmax_depth, pixel_filter
+from sequences.dsec.sequence import open_dsec_sequence
+from slam.window_dsi import DsiConfig, WindowDsiBuilder
+
+
+def median_relative_error(builder, seq, t_ref):
+    window = builder.build(t_ref)
+    depth = argmax_depth(window.fused, ArgmaxDepthConfig(pixel_filter=pixel_filter("orig", "dsec")))
+    _, gt = seq.depth_gt.nearest(t_ref, 50_000)
+    sel = depth.mask & np.isfinite(gt) & (gt < 50)
+    return np.median(np.abs(depth.depth_m[sel] - gt[sel]) / gt[sel]), sel.sum(), window
+
+
+@pytest.fixture(scope="module")
+def seq(small_street_root):
+    return open_dsec_sequence(small_street_root)
+
+
+def test_windows_follow_the_dsec_protocol(seq):
+    builder = WindowDsiBuilder(seq, DsiConfig(num_planes=60))
+    times = builder.reference_times()
+    assert len(times) >= 2
+    np.testing.assert_array_equal(np.diff(times), 100_000)
+    first_event = seq.time_range_us[0]
+    assert times[0] == first_event + 200_000  # the first full 0.2 s window, RV at its end
+    window = builder.build(int(times[0]))
+    assert window.window_us == (int(times[0]) - 200_000, int(times[0]))
+    assert set(window.per_camera) == {"left", "right"} and min(window.num_events.values()) > 1000
+    np.testing.assert_allclose(window.grid.T_world_rv, seq.trajectory.interpolate(times[0]), atol=1e-12)
+
+
+# Measured: stereo 5-7 %, monocular 11-21 % at this resolution (192x144) and 0.2 s windows.
+@pytest.mark.parametrize(("cameras", "bound"), [("stereo", 0.10), ("left", 0.18)])
+def test_argmax_depth_matches_ground_truth(seq, cameras, bound):
+    builder = WindowDsiBuilder(seq, DsiConfig(num_planes=60, cameras=cameras))
+    t_ref = int(builder.reference_times()[1])
+    err, n, _ = median_relative_error(builder, seq, t_ref)
+    assert n > 300
+    assert err < bound, f"median relative error {err:.3f} over {n} pixels"
+
+
+def test_wrong_poses_break_the_depth(seq):
+    good = WindowDsiBuilder(seq, DsiConfig(num_planes=60))
+    t_ref = int(good.reference_times()[1])
+    err_good, _, _ = median_relative_error(good, seq, t_ref)
+    # Poses that drift sideways (0.8 m over the sequence): the rays no longer meet, depth goes wrong.
+    poses = seq.trajectory.T_world_body.copy()
+    poses[:, :3, 3] += np.linspace(0, 1.0, len(poses))[:, None] * np.array([0.8, 0.0, 0.0])
+    wrong = WindowDsiBuilder(seq, DsiConfig(num_planes=60), trajectory=Trajectory(seq.trajectory.t_us, poses))
+    err_wrong, _, _ = median_relative_error(wrong, seq, t_ref)
+    assert err_wrong > 2 * err_good
+
+
+def test_monocular_sequence_cannot_build_stereo(seq):
+    from dataclasses import replace
+
+    from sequences.sequence import CameraRig
+
+    rig = CameraRig({"left": seq.rig.cameras["left"]}, {"left": np.eye(4)}, seq.rig.virtual_P)
+    mono = replace(seq, rig=rig, events={"left": seq.events["left"]})
+    with pytest.raises(ConfigError, match="monocular"):
+        WindowDsiBuilder(mono, DsiConfig(cameras="stereo"))
