@@ -1,0 +1,93 @@
+"""The DERD-Net network (``PixelwiseConvGRU`` of the reference code, NeurIPS 2025).
+
+One Sub-DSI ``(D, S, S)`` (S = 2r + 1, planes ordered NEAR -> FAR, divided by its own maximum) goes
+through
+
+    Conv3d(1 -> 4, kernel 3, stride (2, 1, 1), padding (1, 0, 0)) -> ReLU
+    -> per depth step, flatten (channel, h, w): feature index c (S-2)^2 + h (S-2) + w
+    -> GRU(4 (S-2)^2 -> 100), zero initial state, the last hidden state (after the farthest plane)
+    -> Linear(100, 100) -> ReLU -> Linear(100, 1 or 9)
+
+and yields normalised LINEAR depth ``y`` (z = zmin + y (zmax - zmin)), unclipped. The conv pads only
+the depth axis, so the spatial size shrinks by 2 and the depth axis halves (ceil(D/2) GRU steps):
+any D works. The module names (``conv3d.0``, ``gru``, ``dense_output.0``, ``dense_output.3``) are the
+reference's, so the official state dicts load with ``strict=True``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from core.errors import ConfigError, InputError
+
+MULTIPIXEL_OUTPUTS = 9  # the 3x3 neighbourhood, row-major
+
+
+class DerdNet(nn.Module):
+    """Pixel-wise Conv3d + GRU depth regressor.
+
+    Args:
+        radius: Sub-DSI half size r (S = 2r + 1: 2 -> 5x5, 3 -> 7x7 as released, 4 -> 9x9).
+        outputs: 1 (single-pixel) or 9 (multi-pixel: the 3x3 neighbourhood, row-major).
+        channels: conv output channels (4 in the paper).
+        hidden: GRU hidden size and width of the first dense layer (100 in the paper).
+        dropout: dropout rate after the conv and the first dense layer (0 in the paper; inactive
+            in eval mode). The Dropout modules keep the reference's Sequential indices.
+    """
+
+    def __init__(
+        self, radius: int = 3, outputs: int = 1, *, channels: int = 4, hidden: int = 100, dropout: float = 0.0
+    ) -> None:
+        super().__init__()
+        if not isinstance(radius, int) or radius < 1:
+            raise ConfigError(f"DERD-Net Sub-DSI radius must be an integer >= 1, got {radius!r}")
+        if outputs not in (1, MULTIPIXEL_OUTPUTS):
+            raise ConfigError(
+                f"DERD-Net outputs must be 1 (single-pixel) or 9 (multi-pixel), got {outputs!r}"
+            )
+        if channels < 1 or hidden < 1 or not 0.0 <= dropout < 1.0:
+            raise ConfigError(
+                f"need channels >= 1, hidden >= 1 and 0 <= dropout < 1, got {channels}, {hidden}, {dropout}"
+            )
+        self.radius = radius
+        self.outputs = outputs
+        self.channels = channels
+        self.hidden = hidden
+        inner = 2 * radius - 1  # spatial size after the unpadded 3x3 kernel
+        self.conv3d = nn.Sequential(
+            nn.Conv3d(1, channels, kernel_size=3, stride=(2, 1, 1), padding=(1, 0, 0)),
+            nn.ReLU(),
+            nn.Dropout(dropout),
+        )
+        self.gru = nn.GRU(channels * inner * inner, hidden, num_layers=1, batch_first=True)
+        self.dense_output = nn.Sequential(
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Dropout(dropout),
+            nn.Linear(hidden, outputs),
+        )
+
+    @property
+    def side(self) -> int:
+        """S = 2r + 1, the Sub-DSI width and height in pixels."""
+        return 2 * self.radius + 1
+
+    def forward(self, sub_dsi: torch.Tensor) -> torch.Tensor:
+        """Raw normalised depth of a batch of Sub-DSIs.
+
+        Args:
+            sub_dsi: (B, D, S, S) float32, planes near -> far, each Sub-DSI divided by its maximum.
+
+        Returns:
+            (B, outputs) float32, unclipped normalised linear depth.
+        """
+        if sub_dsi.ndim != 4 or sub_dsi.shape[2:] != (self.side, self.side) or sub_dsi.shape[1] < 1:
+            raise InputError(
+                f"DERD-Net (radius {self.radius}) takes Sub-DSIs (B, D, {self.side}, {self.side}), "
+                f"got {tuple(sub_dsi.shape)}"
+            )
+        x = self.conv3d(sub_dsi.unsqueeze(1))  # (B, C, ceil(D/2), S-2, S-2)
+        x = x.transpose(1, 2).flatten(2)  # (B, steps, C (S-2)^2): channel-major features per step
+        _, h_last = self.gru(x)  # (1, B, hidden): the state after the last (farthest) step
+        return self.dense_output(h_last[0])

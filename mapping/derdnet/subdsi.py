@@ -1,0 +1,160 @@
+"""Sub-DSIs: the network's input around each selected pixel.
+
+For a pixel (row, col) the Sub-DSI is ``votes[:, row - r : row + r + 1, col - r : col + r + 1]``,
+shape (D, S, S) with S = 2r + 1 (7x7 for the released r = 3). Two conventions of the official
+checkpoints are applied here, at DERD-Net's input boundary:
+
+- the depth axis is FLIPPED: our DSIs store plane 0 = farthest (docs/CONVENTIONS.md), the
+  checkpoints were trained on planes ordered near -> far (the reference flips the MC-EMVS files);
+- each Sub-DSI is divided by its own maximum over (D, S, S); an all-zero Sub-DSI stays zero.
+
+Pixels closer than ``margin`` (3 in the reference, at least r) to the image border get no Sub-DSI.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from core.errors import ConfigError, InputError
+from mapping.pixel_selection import (
+    PixelFilter,
+    adaptive_threshold_mask,
+    border_mask,
+    confidence_and_argmax,
+    confidence_to_u8,
+)
+
+DEFAULT_RADIUS = 3
+DEFAULT_MARGIN = 3
+
+
+def selection_mask(
+    votes: np.ndarray, pixel_filter: PixelFilter, *, max_confidence: float = 0.0, margin: int = DEFAULT_MARGIN
+) -> np.ndarray:
+    """DERD-Net's pixel selection: adaptive Gaussian threshold of the 8-bit confidence, minus a border.
+
+    Args:
+        votes: (D, H, W) float32 DSI.
+        pixel_filter: block size and C (``pixel_filter("orig" | "denser", dataset)``).
+        max_confidence: 8-bit scale pin (0 = per-DSI max), as MC-EMVS / DERD-Net.
+        margin: border width [px] without selection (3 in the reference).
+
+    Returns:
+        (H, W) bool.
+    """
+    confidence, _ = confidence_and_argmax(votes)
+    mask = adaptive_threshold_mask(confidence_to_u8(confidence, max_confidence), pixel_filter)
+    return mask & border_mask(confidence.shape, margin)
+
+
+def selected_pixels(mask: np.ndarray, radius: int = DEFAULT_RADIUS) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns (int64, row-major order) of the pixels of ``mask`` at least ``radius`` px inside.
+
+    Pixels nearer the border than ``radius`` are dropped: their Sub-DSI would leave the image.
+    """
+    if mask.ndim != 2:
+        raise InputError(f"a pixel mask is (H, W), got shape {mask.shape}")
+    rows, cols = np.nonzero(np.asarray(mask, bool) & border_mask(mask.shape, radius))
+    return rows.astype(np.int64), cols.astype(np.int64)
+
+
+PARALLEL_MIN = 256  # fewer Sub-DSIs are gathered on one thread: a parallel launch costs more than it saves
+
+
+@numba.njit(cache=True)
+def _gather_one(
+    votes: np.ndarray, row: int, col: int, radius: int, flip: bool, normalise: bool, out: np.ndarray
+) -> None:
+    num_planes = votes.shape[0]
+    side = 2 * radius + 1
+    peak = np.float32(0.0)
+    for d in range(num_planes):
+        k = num_planes - 1 - d if flip else d
+        for i in range(side):
+            for j in range(side):
+                v = votes[k, row - radius + i, col - radius + j]
+                out[d, i, j] = v
+                peak = max(peak, v)
+    if normalise and peak > 0:
+        out /= peak  # the block is still in cache
+
+
+@numba.njit(parallel=True, cache=True)
+def _gather_parallel(votes, rows, cols, radius, flip, normalise, out) -> None:
+    for n in numba.prange(rows.size):
+        _gather_one(votes, rows[n], cols[n], radius, flip, normalise, out[n])
+
+
+@numba.njit(cache=True)
+def _gather_serial(votes, rows, cols, radius, flip, normalise, out) -> None:
+    for n in range(rows.size):
+        _gather_one(votes, rows[n], cols[n], radius, flip, normalise, out[n])
+
+
+def _gather(votes, rows, cols, radius, flip, normalise, out) -> None:
+    kernel = _gather_parallel if rows.size >= PARALLEL_MIN else _gather_serial
+    kernel(votes, rows, cols, radius, flip, normalise, out)
+
+
+def _check_centres(votes: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius: int):
+    if votes.ndim != 3:
+        raise InputError(f"a DSI is (D, H, W), got shape {votes.shape}")
+    if not isinstance(radius, int | np.integer) or radius < 0:
+        raise ConfigError(f"Sub-DSI radius must be an integer >= 0, got {radius!r}")
+    rows = np.ascontiguousarray(rows, np.int64).reshape(-1)
+    cols = np.ascontiguousarray(cols, np.int64).reshape(-1)
+    if rows.shape != cols.shape:
+        raise InputError(f"rows and cols must have the same length, got {rows.shape} and {cols.shape}")
+    _, h, w = votes.shape
+    if rows.size and (
+        rows.min() < radius or rows.max() >= h - radius or cols.min() < radius or cols.max() >= w - radius
+    ):
+        raise InputError(
+            f"Sub-DSI centres must lie at least {radius} px inside the {w}x{h} image (rows "
+            f"{rows.min()}..{rows.max()}, cols {cols.min()}..{cols.max()})"
+        )
+    return np.ascontiguousarray(votes, np.float32), rows, cols, int(radius)
+
+
+def gather_sub_dsis(votes: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius: int) -> np.ndarray:
+    """Raw Sub-DSIs in the DSI's own plane order (no flip, no normalisation).
+
+    Args:
+        votes: (D, H, W) DSI.
+        rows, cols: (N,) pixel centres, at least ``radius`` px from the border.
+
+    Returns:
+        (N, D, S, S) float32, a new C-contiguous array.
+    """
+    votes, rows, cols, radius = _check_centres(votes, rows, cols, radius)
+    out = np.empty((rows.size, votes.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
+    _gather(votes, rows, cols, radius, False, False, out)
+    return out
+
+
+def normalise_by_max(sub_dsis: np.ndarray) -> np.ndarray:
+    """Divide each Sub-DSI (axis 0) by its maximum over the other axes, in place; zero max -> unchanged."""
+    peak = sub_dsis.reshape(len(sub_dsis), -1).max(axis=1) if sub_dsis.size else np.zeros(len(sub_dsis))
+    scale = np.where(peak > 0, peak, 1.0).astype(sub_dsis.dtype)
+    sub_dsis /= scale.reshape((-1,) + (1,) * (sub_dsis.ndim - 1))
+    return sub_dsis
+
+
+def extract_sub_dsis(
+    votes: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius: int = DEFAULT_RADIUS
+) -> np.ndarray:
+    """Network-ready Sub-DSIs: gathered, depth axis flipped to near -> far, each divided by its max.
+
+    Args:
+        votes: (D, H, W) float32 DSI, plane 0 = farthest (our layout).
+        rows, cols: (N,) pixel centres, at least ``radius`` px from the border.
+        radius: half size r (S = 2r + 1).
+
+    Returns:
+        (N, D, S, S) float32; index 1 runs from the nearest plane (0) to the farthest (D - 1).
+    """
+    votes, rows, cols, radius = _check_centres(votes, rows, cols, radius)
+    out = np.empty((rows.size, votes.shape[0], 2 * radius + 1, 2 * radius + 1), np.float32)
+    _gather(votes, rows, cols, radius, True, True, out)  # one pass: flip, copy and per-Sub-DSI max
+    return out

@@ -1,0 +1,107 @@
+"""Sub-DSI extraction for DERD-Net: gather, near-first flip, per-Sub-DSI max normalisation, border."""
+
+import numpy as np
+import pytest
+import torch
+
+from core.errors import InputError
+from mapping.derdnet import (
+    extract_sub_dsis,
+    gather_sub_dsis,
+    normalise_by_max,
+    selected_pixels,
+    selection_mask,
+)
+from mapping.pixel_selection import PixelFilter
+
+torch.set_num_threads(1)
+
+
+def loop_sub_dsis(votes, rows, cols, r, *, flip, normalise):
+    """The plain definition: slice, optionally reverse the planes, divide by the max when > 0."""
+    out = []
+    for row, col in zip(rows, cols, strict=True):
+        sub = votes[:, row - r : row + r + 1, col - r : col + r + 1].copy()
+        if flip:
+            sub = sub[::-1].copy()
+        if normalise and sub.max() > 0:
+            sub = sub / sub.max()
+        out.append(sub)
+    return np.array(out, np.float32).reshape(len(rows), votes.shape[0], 2 * r + 1, 2 * r + 1)
+
+
+@pytest.mark.parametrize("radius", [2, 3, 4])
+def test_extraction_matches_a_plain_loop(radius):
+    rng = np.random.default_rng(radius)
+    votes = (rng.random((13, 20, 24)) * 9).astype(np.float32)
+    votes[:, 8:, 10:] = 0.0  # a region of empty Sub-DSIs: the zero-max guard
+    rows = rng.integers(radius, 20 - radius, 40)
+    cols = rng.integers(radius, 24 - radius, 40)
+    rows[:3], cols[:3] = [radius, 19 - radius, 15], [radius, 23 - radius, 18]  # both extremes, one empty
+    got = extract_sub_dsis(votes, rows, cols, radius)
+    assert got.shape == (40, 13, 2 * radius + 1, 2 * radius + 1) and got.dtype == np.float32
+    assert got.flags.c_contiguous
+    np.testing.assert_array_equal(got, loop_sub_dsis(votes, rows, cols, radius, flip=True, normalise=True))
+    raw = gather_sub_dsis(votes, rows, cols, radius)
+    np.testing.assert_array_equal(raw, loop_sub_dsis(votes, rows, cols, radius, flip=False, normalise=False))
+    assert not np.any(np.isnan(got)) and np.all(got[2] == 0)
+
+
+def test_depth_axis_is_flipped_to_near_first():
+    # our plane k (0 = farthest) holds k + 1; near-first index d = D-1-k holds D - d
+    num_planes = 10
+    votes = np.broadcast_to(np.arange(1, num_planes + 1, dtype=np.float32)[:, None, None], (10, 9, 9)).copy()
+    sub = extract_sub_dsis(votes, np.array([4]), np.array([4]), 3)
+    np.testing.assert_allclose(sub[0, :, 3, 3], (num_planes - np.arange(num_planes)) / num_planes)
+    assert sub[0, 0, 0, 0] == 1.0  # the nearest plane (our last) comes first
+
+
+def test_each_sub_dsi_is_divided_by_its_own_maximum():
+    votes = np.zeros((4, 9, 12), np.float32)
+    votes[1, 4, 3] = 8.0  # Sub-DSI around (4, 3) peaks at 8
+    votes[2, 4, 8] = 0.5  # Sub-DSI around (4, 8) peaks at 0.5 (its window misses the 8)
+    votes[0, 5, 8] = 0.25
+    sub = extract_sub_dsis(votes, np.array([4, 4]), np.array([3, 8]), 3)
+    assert sub[0].max() == 1.0 and sub[1].max() == 1.0
+    assert sub[1, 3, 4, 3] == 0.5  # 0.25 / 0.5, on our plane 0 = near-first index 3
+    # scale invariance: the network sees the same input for a DSI with 10x the events
+    np.testing.assert_allclose(
+        extract_sub_dsis(votes * 10, np.array([4]), np.array([3]), 3), sub[:1], rtol=1e-6
+    )
+
+
+def test_normalise_by_max_known_values_and_zero_guard():
+    x = np.array([[[2.0, 4.0]], [[0.0, 0.0]], [[0.0, 3.0]]], np.float32)
+    np.testing.assert_array_equal(normalise_by_max(x), [[[0.5, 1.0]], [[0.0, 0.0]], [[0.0, 1.0]]])
+    assert normalise_by_max(np.zeros((0, 5, 3, 3), np.float32)).shape == (0, 5, 3, 3)
+
+
+def test_selected_pixels_drop_the_border_in_row_major_order():
+    mask = np.ones((9, 10), bool)
+    rows, cols = selected_pixels(mask, 3)
+    assert rows.dtype == np.int64
+    np.testing.assert_array_equal(rows, np.repeat([3, 4, 5], 4))
+    np.testing.assert_array_equal(cols, np.tile([3, 4, 5, 6], 3))
+    assert selected_pixels(np.zeros((9, 10), bool), 3)[0].size == 0
+
+
+def test_selection_mask_keeps_a_bright_interior_pixel_and_drops_border_ones():
+    votes = np.zeros((5, 12, 14), np.float32)
+    votes[2, 6, 7] = 50.0  # interior peak
+    votes[2, 1, 2] = 50.0  # as bright, but inside the 3-px border
+    mask = selection_mask(votes, PixelFilter(5, -4))
+    assert mask.shape == (12, 14)
+    assert mask[6, 7] and not mask[1, 2]
+    assert mask.sum() == 1
+
+
+def test_centres_too_close_to_the_border_raise():
+    votes = np.zeros((3, 10, 10), np.float32)
+    with pytest.raises(InputError, match="at least 3 px inside"):
+        extract_sub_dsis(votes, np.array([2]), np.array([5]), 3)
+    with pytest.raises(InputError, match="at least 3 px inside"):
+        extract_sub_dsis(votes, np.array([5]), np.array([7]), 3)
+    with pytest.raises(InputError, match="same length"):
+        extract_sub_dsis(votes, np.array([5, 5]), np.array([5]), 3)
+    with pytest.raises(InputError, match=r"\(D, H, W\)"):
+        extract_sub_dsis(votes[0], np.array([5]), np.array([5]), 3)
