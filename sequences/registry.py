@@ -59,6 +59,29 @@ class SequenceInfo:
     description: str
 
 
+def discover_sequences(data_root: str | Path | None = None) -> list[SequenceInfo]:
+    """Unregistered real sequences found under the data roots.
+
+    DSEC drives are folders of ``$DSEC_ROOT`` (or ``data_root``) that hold ``events/left/events.h5``;
+    MVSEC sequences are ``*_data.hdf5`` files in ``$MVSEC_ROOT``. They open by their folder or
+    sequence name.
+    """
+    found = []
+    dsec = data_root if data_root is not None else os.environ.get("DSEC_ROOT")
+    registered = set(DSEC_DRIVES.values())
+    if dsec and Path(dsec).expanduser().is_dir():
+        for folder in sorted(Path(dsec).expanduser().iterdir()):
+            if folder.name not in registered and (folder / "events" / "left" / "events.h5").is_file():
+                found.append(SequenceInfo(folder.name, "dsec", f"DSEC drive found in {folder.parent}"))
+    mvsec = os.environ.get("MVSEC_ROOT")
+    if mvsec and Path(mvsec).expanduser().is_dir():
+        for data in sorted(Path(mvsec).expanduser().glob("*_data.hdf5")):
+            name = data.name[: -len("_data.hdf5")]
+            if name not in MVSEC_SEQUENCES:
+                found.append(SequenceInfo(name, "mvsec", f"MVSEC sequence found in {data.parent}"))
+    return found
+
+
 def available_sequences() -> list[SequenceInfo]:
     """Every registered name with a one-line description."""
     out = []
@@ -158,5 +181,14 @@ def open_sequence(
     folder = Path(name).expanduser()
     if folder.is_dir():
         return open_dsec_sequence(folder, poses=poses)
+    discovered = {info.name: info for info in discover_sequences(data_root)}
+    if name in discovered and discovered[name].kind == "dsec":
+        return open_dsec_sequence(_data_root(data_root, "DSEC_ROOT", name) / name, poses=poses, name=name)
+    if name in discovered:
+        from sequences.mvsec.sequence import open_mvsec_sequence
+
+        root = _data_root(None, "MVSEC_ROOT", name)
+        camchain = root / "camchain-imucam-indoor_flying.yaml"
+        return open_mvsec_sequence(root / f"{name}_data.hdf5", root / f"{name}_gt.hdf5", camchain, name=name)
     known = ", ".join(s.name for s in available_sequences())
     raise InputError(f"unknown sequence {name!r}: use one of {known}, or a folder in the DSEC layout")

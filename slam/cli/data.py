@@ -16,6 +16,7 @@ from sequences.registry import (
     SYNTHETIC,
     available_sequences,
     cache_root,
+    discover_sequences,
     ensure_synthetic,
     open_sequence,
     synthetic_path,
@@ -27,7 +28,8 @@ from slam.cli.common import run_cli
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="slam-data", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("list", help="registered sequences and where synthetic ones are cached")
+    lst = sub.add_parser("list", help="registered and discovered sequences, and the synthetic cache")
+    lst.add_argument("--data-root", type=Path, help="folder with DSEC drives (default $DSEC_ROOT)")
     gen = sub.add_parser("generate", help="simulate synthetic sequences (into the cache by default)")
     gen.add_argument("names", nargs="+", metavar="NAME", help="synthetic sequence names")
     gen.add_argument(
@@ -42,9 +44,9 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _list() -> None:
+def _list(data_root: Path | None) -> None:
     print(f"synthetic cache: {cache_root() / 'synthetic'}")
-    for item in available_sequences():
+    for item in [*available_sequences(), *discover_sequences(data_root)]:
         cached = ""
         if item.kind == "synthetic":
             cached = "  [cached]" if synthetic_path(item.name).is_dir() else ""
@@ -107,7 +109,7 @@ def _info(name: str, data_root: Path | None, poses: Path | None) -> None:
 def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "list":
-        _list()
+        _list(args.data_root)
     elif args.command == "generate":
         _generate(args.names, args.out)
     else:

@@ -1,5 +1,7 @@
 """Synthetic sequences on disk: the DSEC layout, consistent ground truth, atomic output, registry keys."""
 
+import h5py
+import hdf5plugin  # noqa: F401  (registers the Blosc filter)
 import numpy as np
 import pytest
 import yaml
@@ -113,3 +115,16 @@ def test_dsi_camera_of_the_spec_is_scaled(tiny_root):
     rig = rig_for(TINY)
     cam = dsi_virtual_camera(rig.virtual_P, rig.left.resolution_wh)
     assert cam.shape_hw == (96, 128)
+
+
+def test_same_spec_gives_identical_files(tiny_root, tmp_path):
+    again = generate_synthetic_sequence(TINY, tmp_path / "again", progress=False)
+    for side in ("left", "right"):
+        with (
+            h5py.File(tiny_root / "events" / side / "events.h5") as a,
+            h5py.File(again / "events" / side / "events.h5") as b,
+        ):
+            for key in ("events/x", "events/y", "events/p", "events/t", "ms_to_idx", "t_offset"):
+                np.testing.assert_array_equal(a[key][()], b[key][()], err_msg=f"{side} {key}")
+    for rel in ("groundtruth/depth/000003.npy", "groundtruth/poses_left.tum", "disparity/event/000004.png"):
+        assert (tiny_root / rel).read_bytes() == (again / rel).read_bytes(), rel

@@ -13,3 +13,16 @@ def small_street_root(tmp_path_factory):
     return generate_synthetic_sequence(
         SMALL_STREET, tmp_path_factory.mktemp("sequences") / "small_street", progress=False
     )
+
+
+# The end-to-end check runs at the real DSEC resolution (640x480), 0.45 s.
+FULL_STREET = SyntheticSequenceSpec(
+    "street", "dsec_zurich_city_04", "dsec", 0.45, seed=0, resolution_scale=1.0, gt_max_depth_m=100.0
+)
+
+
+@pytest.fixture(scope="session")
+def full_street_root(tmp_path_factory):
+    return generate_synthetic_sequence(
+        FULL_STREET, tmp_path_factory.mktemp("sequences") / "full_street", progress=False
+    )

@@ -86,3 +86,14 @@ def test_data_list_and_generate_into_the_cache(tmp_path, monkeypatch, capsys):
 def test_data_generate_rejects_unknown_names(capsys):
     assert data_cli.main(["generate", "zurich_city_04a"]) == 2
     assert "not synthetic" in capsys.readouterr().err
+
+
+def test_data_list_discovers_dsec_folders(small_street_root, tmp_path, monkeypatch, capsys):
+    root = tmp_path / "dsec"
+    root.mkdir()
+    (root / "zurich_city_09_b").symlink_to(small_street_root, target_is_directory=True)
+    monkeypatch.setenv("DSEC_ROOT", str(root))
+    assert data_cli.main(["list"]) == 0
+    assert "zurich_city_09_b" in capsys.readouterr().out
+    assert data_cli.main(["info", "zurich_city_09_b"]) == 0
+    assert json.loads(capsys.readouterr().out)["name"] == "zurich_city_09_b"

@@ -1,5 +1,6 @@
-"""Window DSIs of a simulated sequence: argmax depth agrees with the simulator's ground truth, and
-wrong poses visibly break it (so the events, poses, calibration and GT on disk are consistent)."""
+"""Window DSIs of a simulated sequence: the DSEC protocol's windows and reference views, and wrong
+poses visibly break the depth (the accuracy itself is checked at full resolution in
+test_street_depth_accuracy.py)."""
 
 import numpy as np
 import pytest
@@ -35,16 +36,6 @@ def test_windows_follow_the_dsec_protocol(seq):
     assert window.window_us == (int(times[0]) - 200_000, int(times[0]))
     assert set(window.per_camera) == {"left", "right"} and min(window.num_events.values()) > 1000
     np.testing.assert_allclose(window.grid.T_world_rv, seq.trajectory.interpolate(times[0]), atol=1e-12)
-
-
-# Measured: stereo 5-7 %, monocular 11-21 % at this resolution (192x144) and 0.2 s windows.
-@pytest.mark.parametrize(("cameras", "bound"), [("stereo", 0.10), ("left", 0.18)])
-def test_argmax_depth_matches_ground_truth(seq, cameras, bound):
-    builder = WindowDsiBuilder(seq, DsiConfig(num_planes=60, cameras=cameras))
-    t_ref = int(builder.reference_times()[1])
-    err, n, _ = median_relative_error(builder, seq, t_ref)
-    assert n > 300
-    assert err < bound, f"median relative error {err:.3f} over {n} pixels"
 
 
 def test_wrong_poses_break_the_depth(seq):
