@@ -21,7 +21,7 @@ import json
 import os
 import statistics
 import time
-from pathlib import Path
+import tracemalloc
 
 import numba
 import numpy as np
@@ -142,30 +142,26 @@ def median_ms(fn, repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def _rss_kib(field: str) -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field):
-            return int(line.split()[1])
-    raise RuntimeError(f"{field} not in /proc/self/status")
+def peak_extra_memory_ratio(events, camera, grid) -> float:
+    """Peak memory a build allocates (the DSI included), as a multiple of the DSI size.
 
-
-def peak_extra_memory_ratio(events, camera, grid) -> float | None:
-    """Peak resident memory a build adds over its inputs, as a multiple of the DSI size (Linux)."""
+    NumPy reports its allocations to tracemalloc; the numba kernels allocate only per-thread
+    scratch planes (a few MB), which this does not see.
+    """
+    tracemalloc.start()
     try:
-        Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current RSS
-    except OSError:
-        return None
-    before = _rss_kib("VmRSS")
-    dsi = accumulate_dsi(events, camera, grid)
-    extra = (_rss_kib("VmHWM") - before) * 1024
-    return extra / dsi.votes.nbytes
+        before = tracemalloc.get_traced_memory()[0]
+        dsi = accumulate_dsi(events, camera, grid)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    return (peak - before) / dsi.votes.nbytes
 
 
 def bench_resolution(width, height, num_events, planes, repeats) -> dict:
     events, camera, grid = make_case(width, height, num_events, planes)
     shape = grid.shape
     full_ms = median_ms(lambda: accumulate_dsi(events, camera, grid), repeats)
-    # After the warm-up, so JIT compilation is not counted; freed volumes went back to the OS.
     memory_ratio = peak_extra_memory_ratio(events, camera, grid)
     transfer = transfer_to_reference_plane(events, camera, grid)
     kernel_args = (transfer.x0, transfer.y0, transfer.packet_starts, transfer.scale)
