@@ -90,10 +90,16 @@ def read_tum(path: str | os.PathLike) -> Trajectory:
             stamps are not strictly increasing; the message names the file and the line.
     """
     path = Path(path)
+    if not path.is_file():
+        what = "is a folder" if path.is_dir() else "not found"
+        raise InputError(
+            f"TUM trajectory file {what}: {path}. Expected a text file of lines 't tx ty tz qx qy qz qw' "
+            "(t [s], position [m], quaternion x y z w)."
+        )
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"Cannot read TUM trajectory {path}: {exc}. Check the path.") from exc
+        raise InputError(f"Cannot read TUM trajectory {path}: {exc}; it must be UTF-8 text.") from exc
     t_us: list[int] = []
     rows: list[list[float]] = []
     line_nos: list[int] = []

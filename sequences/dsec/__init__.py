@@ -21,13 +21,14 @@ from sequences.dsec.disparity import (
     read_disparity_timestamps,
     write_disparity_png,
 )
-from sequences.dsec.events import DsecEventFile, write_dsec_events
+from sequences.dsec.events import DsecEventFile, DsecEventWriter, write_dsec_events
 from sequences.dsec.poses import left_camera_trajectory, read_pose_bag, right_camera_trajectory, stamp_to_us
 from sequences.dsec.sequence import DsecEvents, open_dsec_sequence, read_sequence_yaml
 
 __all__ = [
     "DsecCalibration",
     "DsecEventFile",
+    "DsecEventWriter",
     "DsecEvents",
     "depth_to_disparity_rectified",
     "disparity_png_name",

@@ -199,7 +199,10 @@ class DsecEventFile:
         """Events with ``t0_us <= t < t1_us`` (absolute µs on the DSEC clock).
 
         Only the slices of the window are read and decompressed: ``/ms_to_idx`` brackets the window
-        to whole milliseconds, and a binary search on that chunk of ``t`` refines it.
+        to whole milliseconds, and a binary search on that chunk of ``t`` refines it. The result
+        takes 13 bytes per event (its ``t_us`` is a view of the bracket, at most ~2 ms of events
+        longer); the read allocates about 1.8x that in all (EventArray's sort check included), and
+        HDF5 adds its chunk cache (1 MiB per dataset). benchmarks/bench_dsec_slice.py measures it.
 
         Returns:
             EventArray with absolute int64 ``t_us``, uint16 ``x``/``y``, polarity ±1; empty when
@@ -218,18 +221,25 @@ class DsecEventFile:
         if not self._n or rel0 == rel1 or rel1 <= self._t_first or rel0 > self._t_last:
             return EventArray.empty(self._sensor_wh)
         lo, hi = self._bracket(rel0, rel1)
-        t = self._read("events/t", self._t, slice(lo, hi)).astype(np.int64)
-        i0, i1 = (lo + int(i) for i in np.searchsorted(t, [rel0, rel1], side="left"))
+        # HDF5 converts uint32 -> int64 while reading (no uint32 copy); absolute times in place
+        t = self._read("events/t", self._t.astype(np.int64), slice(lo, hi))
+        t += self._t_offset
+        i0, i1 = (lo + int(i) for i in np.searchsorted(t, [t0_us, t1_us], side="left"))
         window = slice(i0, i1)
         p = self._read("events/p", self._p, window)
-        if p.size and p.max() > 1:
-            raise InputError(f"{self.path}: '/events/p' holds {int(p.max())}; DSEC polarities are 0 or 1.")
+        if p.size and (p.max() > 1 or p.min() < 0):
+            bad = int(p.max()) if p.max() > 1 else int(p.min())
+            raise InputError(f"{self.path}: '/events/p' holds {bad}; DSEC polarities are 0 or 1.")
+        polarity = p.view(np.int8) if p.dtype.itemsize == 1 else p.astype(np.int8)
+        polarity *= 2
+        polarity -= 1  # 0/1 -> -1/+1 in place, one byte per event
         try:
-            return EventArray.from_raw(
-                t[i0 - lo : i1 - lo] + self._t_offset,
+            # t is a view of the bracket, at most ~2 ms of events longer than the window
+            return EventArray(
+                t[i0 - lo : i1 - lo],
                 self._read("events/x", self._x, window),
                 self._read("events/y", self._y, window),
-                p,
+                polarity,
                 self._sensor_wh,
             )
         except InputError as exc:
@@ -282,7 +292,8 @@ class DsecEventWriter:
 
     The events go to a temporary file next to ``path`` that replaces ``path`` only on a successful
     :meth:`close` (the end of a ``with`` block without an exception); :meth:`abort`, or an exception
-    inside the ``with`` block, removes it and leaves ``path`` untouched.
+    inside the ``with`` block, removes it and leaves ``path`` untouched (a writer that is never
+    closed leaves its ``.events.tmp-*.h5`` behind: use the ``with`` form).
 
     Args:
         path: output file; its folder must exist.

@@ -29,13 +29,12 @@ import yaml
 from tqdm import tqdm
 
 from core.errors import ConfigError, InputError
-from events import EventArray
 from geometry.camera import CameraModel
 from geometry.trajectory import Trajectory
 from sequences.dsec.calibration import load_dsec_calibration
 from sequences.dsec.calibration_writer import write_dsec_calibration
 from sequences.dsec.disparity import depth_to_disparity_rectified, disparity_png_name, write_disparity_png
-from sequences.dsec.events import write_dsec_events
+from sequences.dsec.events import DsecEventWriter
 from sequences.synthetic.camera_presets import StereoCameraPreset, load_camera_preset
 from sequences.synthetic.esim import EventSimConfig, EventSimulator, ground_truth_depth, stereo_rngs
 from sequences.synthetic.scene import Scene, room_scene, room_trajectory, street_scene, street_trajectory
@@ -144,7 +143,8 @@ def scene_and_trajectory(spec: SyntheticSequenceSpec) -> tuple[Scene, Trajectory
     return scene, Trajectory(trajectory.t_us + START_US, trajectory.T_world_body)
 
 
-def _simulate_camera(
+def _simulate_camera_to_file(
+    path: Path,
     scene: Scene,
     camera: CameraModel,
     trajectory: Trajectory,
@@ -153,21 +153,18 @@ def _simulate_camera(
     t1_us: int,
     label: str,
     progress: bool,
-) -> EventArray:
-    """ESIM along the trajectory in 50 ms chunks (bounded state, a progress bar per camera)."""
+) -> int:
+    """ESIM along the trajectory in 50 ms chunks, each appended to ``events.h5`` (bounded memory).
+
+    Returns the number of events written.
+    """
     sim = EventSimulator(scene, camera, config, rng)
     sim.reset(trajectory, START_US)
-    chunks = []
     ends = np.append(np.arange(START_US + 50_000, t1_us, 50_000), t1_us)
-    for t_end in tqdm(ends, desc=f"simulating {label}", unit="chunk", disable=not progress, leave=False):
-        chunks.append(sim.advance(trajectory, int(t_end)))
-    return EventArray(
-        np.concatenate([c.t_us for c in chunks]),
-        np.concatenate([c.x for c in chunks]),
-        np.concatenate([c.y for c in chunks]),
-        np.concatenate([c.p for c in chunks]),
-        camera.resolution_wh,
-    )
+    with DsecEventWriter(path, t_offset_us=START_US) as writer:
+        for t_end in tqdm(ends, desc=f"simulating {label}", unit="chunk", disable=not progress, leave=False):
+            writer.append(sim.advance(trajectory, int(t_end)))
+        return writer.num_events
 
 
 def _write_text_lines(path: Path, values: np.ndarray) -> None:
@@ -224,9 +221,10 @@ def _write_sequence(spec: SyntheticSequenceSpec, root: Path, name: str, progress
     }
     num_events = {}
     for side, (camera, traj, rng) in cams.items():
-        events = _simulate_camera(scene, camera, traj, config, rng, t1_us, side, progress)
-        write_dsec_events(root / "events" / side / "events.h5", events, t_offset_us=START_US)
-        num_events[side] = len(events)
+        path = root / "events" / side / "events.h5"
+        num_events[side] = _simulate_camera_to_file(
+            path, scene, camera, traj, config, rng, t1_us, side, progress
+        )
 
     write_tum(
         root / "groundtruth" / "poses_left.tum",

@@ -1,4 +1,5 @@
 import itertools
+import tracemalloc
 
 import h5py
 import hdf5plugin
@@ -369,7 +370,7 @@ def test_blosc_plugin_error_on_read_says_import_hdf5plugin(written, monkeypatch)
     with DsecEventFile(path) as f:
         for message in messages:
 
-            def fail(self, index, *args, message=message):
+            def fail(self, index, *args, message=message, **kwargs):
                 raise OSError(message)
 
             with monkeypatch.context() as m:
@@ -392,3 +393,21 @@ def test_truncated_written_file_at_several_lengths(written, tmp_path):
         with pytest.raises(InputError, match=rf"cut_{fraction}\.h5.*truncated"):
             with DsecEventFile(cut) as f:
                 f.read(0, 2**62)
+
+
+def test_read_allocates_about_twice_the_window(tmp_path):
+    """numpy memory of a read: the window itself (13 bytes/event) plus EventArray's sort check
+    (8 bytes/event), not the uint32 -> int64 and 0/1 -> ±1 copies, nor anything of the whole file."""
+    events = synthetic_events(np.random.default_rng(8), n=200_000, span_us=1_000_000)
+    path = tmp_path / "events.h5"
+    write_dsec_events(path, events, T_OFFSET_US, chunk_events=4096)
+    with DsecEventFile(path) as f:
+        for t0, t1 in [(0, 2**62), (events.start_us + 300_000, events.start_us + 500_000)]:
+            f.read(t0, t1)  # warm-up
+            tracemalloc.start()
+            window = f.read(t0, t1)
+            _, peak = tracemalloc.get_traced_memory()
+            tracemalloc.stop()
+            own = sum(getattr(window, name).nbytes for name in ("t_us", "x", "y", "p"))
+            assert len(window) > 30_000
+            assert peak < 2.2 * own + 64 * 1024, (peak, own)

@@ -6,12 +6,16 @@ from rosbags.rosbag1 import Writer
 from rosbags.typesys import Stores, get_typestore
 
 from core.errors import InputError
-from geometry import log_so3, rotation_to_quat_xyzw
+from events import EventArray
+from geometry import TrajectoryRangeError, log_so3, rotation_to_quat_xyzw
+from geometry.trajectory import format_us_as_s
 from sequences.dsec import (
+    DsecEventFile,
     left_camera_trajectory,
     load_dsec_calibration,
     read_pose_bag,
     right_camera_trajectory,
+    write_dsec_events,
 )
 from sequences.dsec.poses import stamp_to_us
 from sequences.tum import read_tum
@@ -167,3 +171,24 @@ def test_truncated_real_bag_names_the_file(tmp_path):
     cut.write_bytes(BAG.read_bytes()[:400_000])
     with pytest.raises(InputError, match=r"Cannot read .*cut\.bag as a ROS bag"):
         read_pose_bag(cut)
+
+
+def test_poses_not_covering_the_events_name_both_ranges(tmp_path):
+    """Events of a DSEC events.h5 at 2.0-2.3 s, poses from a bag at 1.0-1.1 s: interpolating the poses
+    at the events' times fails with both time ranges in the message."""
+    rng = np.random.default_rng(0)
+    t_us = np.sort(rng.integers(2_000_000, 2_300_000, 1000))
+    events = EventArray(
+        t_us, rng.integers(0, 640, 1000), rng.integers(0, 480, 1000), np.ones(1000), (640, 480)
+    )
+    write_dsec_events(tmp_path / "events.h5", events, t_offset_us=1_990_000)
+    poses = read_pose_bag(_write_bag(tmp_path / "p.bag"))
+    with DsecEventFile(tmp_path / "events.h5") as f:
+        t0, t1 = f.time_range_us
+    assert not poses.covers(t0, t1)
+    with pytest.raises(
+        TrajectoryRangeError,
+        match=rf"Requested times \[{format_us_as_s(t0)} s, {format_us_as_s(t1)} s\] are outside the "
+        r"trajectory's time range \[1\.000000 s, 1\.100000 s\]",
+    ):
+        poses.interpolate(np.array([t0, t1]))

@@ -99,8 +99,13 @@ def test_bad_rows_name_the_line(tmp_path, rows, pattern):
 
 
 def test_missing_and_empty_files(tmp_path):
-    with pytest.raises(InputError, match=r"nope\.txt"):
+    with pytest.raises(InputError, match=r"not found: .*nope\.txt\. Expected a text file of lines 't tx ty"):
         read_tum(tmp_path / "nope.txt")
+    with pytest.raises(InputError, match=r"TUM trajectory file is a folder"):
+        read_tum(tmp_path)
+    (tmp_path / "latin1.txt").write_bytes(b"# caf\xe9\n")
+    with pytest.raises(InputError, match=r"Cannot read TUM trajectory .*latin1\.txt"):
+        read_tum(tmp_path / "latin1.txt")
     (tmp_path / "empty.txt").write_text("# only a comment\n")
     with pytest.raises(InputError, match=r"empty\.txt holds no poses"):
         read_tum(tmp_path / "empty.txt")
