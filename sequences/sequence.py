@@ -374,7 +374,7 @@ class Sequence:
         self.close()
 
 
-# The benchmark protocols (datasets.md §2.7, §3.3; DERD-Net): depth range [m] and standard windows
+# The benchmark protocols (MC-EMVS and DERD-Net on DSEC and MVSEC): depth range [m] and standard windows
 DEFAULT_DEPTH_RANGE_M: dict[str, tuple[float, float]] = {"dsec": (4.0, 50.0), "mvsec": (1.0, 6.5)}
 DEFAULT_DSI_WINDOWS: dict[str, DsiWindows] = {
     "dsec": DsiWindows(duration_us=200_000, step_us=100_000, reference="end"),

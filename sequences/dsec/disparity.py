@@ -4,9 +4,9 @@ DSEC's event disparity (``<seq>/disparity/event/000000.png``, ``000002.png``, ..
 *rectified* left event view camRect0 and is stored as uint16 PNG with ``disparity = value / 256``
 px and ``0 = invalid``. MC-EMVS and DERD-Net evaluate depth in the *undistorted, unrectified* left
 camera (the DSI frame, pinhole ``DsecCalibration.virtual_P``) instead;
-:func:`disparity_to_depth_unrectified` follows their protocol (``evaluate_mcemvs_dsec.py``,
-datasets.md §2.7) and :func:`depth_to_disparity_rectified` is its inverse, for simulators that write
-DSEC-style ground truth.
+:func:`disparity_to_depth_unrectified` follows their protocol (MC-EMVS'
+``evaluate_mcemvs_dsec.py``) and :func:`depth_to_disparity_rectified` is its inverse, for
+simulators that write DSEC-style ground truth.
 """
 
 from __future__ import annotations

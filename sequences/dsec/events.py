@@ -1,6 +1,6 @@
 """DSEC ``events/{left,right}/events.h5``: reading time windows and writing files in the same layout.
 
-Layout (datasets.md §2.2): ``/events/x``, ``/events/y`` (N,) uint16 raw (distorted) pixels,
+Layout (the DSEC release): ``/events/x``, ``/events/y`` (N,) uint16 raw (distorted) pixels,
 ``/events/p`` (N,) uint8 {0, 1}, ``/events/t`` (N,) unsigned µs relative to ``/t_offset`` (int64
 scalar µs), and ``/ms_to_idx`` (M,) with ``t[ms_to_idx[ms]] >= ms * 1000 > t[ms_to_idx[ms] - 1]``,
 i.e. the index of the first event at or after each millisecond. Absolute time on the DSEC clock

@@ -22,7 +22,7 @@ Layout of ``<root>`` (only the calibration and the left events are required)::
 The DSI frame is the undistorted, unrectified left camera with the rig's DSI pinhole
 ``dsi_virtual_camera(virtual_P, (W, H))``; ``virtual_P`` defaults to the DSEC choice
 ``cv2.getOptimalNewCameraMatrix(K0, D0, (W, H), 0)``. Depth GT comes from ``groundtruth/depth`` when
-present, otherwise from the disparity PNGs (MC-EMVS' protocol, datasets.md §2.7); both are loaded
+present, otherwise from the disparity PNGs (MC-EMVS' DSEC evaluation protocol); both are loaded
 lazily, one map per lookup. All times are absolute int64 µs on the events' clock.
 """
 

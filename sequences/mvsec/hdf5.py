@@ -1,6 +1,6 @@
 """MVSEC hdf5 files: ``<seq>_data.hdf5`` (events) and ``<seq>_gt.hdf5`` (depth, poses).
 
-Layout (datasets.md §3):
+Layout (the MVSEC release):
 
 * ``<seq>_data.hdf5``: ``davis/{left,right}/events`` (N, 4) float64 rows ``[x, y, t, p]`` with raw
   (distorted) pixel column x and row y, t in UNIX seconds and p in {-1, +1}, sorted by t.

@@ -38,11 +38,21 @@ from events.event_array import EventArray
 from geometry.camera import CameraModel, PinholeCamera
 from geometry.se3 import check_rigid, inverse
 from geometry.trajectory import Trajectory, format_time_range_s
-from sequences.synthetic.render import PreparedRays, pixel_rays, prepare_rays, render, render_depth_pinhole
+from sequences.synthetic.render import (
+    TILE,
+    PreparedRays,
+    all_tiles,
+    pixel_rays,
+    prepare_rays,
+    render_depth_pinhole,
+    render_tiles_into,
+)
 from sequences.synthetic.scene import Scene
 
 _MODEL_CODE = {"none": 0, "radtan": 1, "equidistant": 2}
 _NEVER_US = np.iinfo(np.int64).min // 2  # "no event yet": far enough below any time, no overflow
+# a tile is re-rendered when its motion would pass this fraction of max_flow_px by the next render time
+_RESAMPLE_FRACTION = 0.95
 
 
 @dataclass(frozen=True)
@@ -65,6 +75,9 @@ class EventSimConfig:
         max_render_interval_us: the longest interval between renders [µs] (bounds the error of the
             linear-in-time model of L when the camera barely moves).
         flow_stride: the flow bound is evaluated on every ``flow_stride``-th pixel in x and y.
+        per_tile_renders: re-render only the 16 x 16 pixel tiles whose own image motion since their
+            last render needs a new sample (see :class:`EventSimulator`); False renders the whole
+            image at every render time.
         seed: seeds the thresholds and the noise.
     """
 
@@ -78,6 +91,7 @@ class EventSimConfig:
     min_render_interval_us: int = 10
     max_render_interval_us: int = 5_000
     flow_stride: int = 2
+    per_tile_renders: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -163,6 +177,102 @@ def _emit_kernel(la, lb, ta, tb, ref, c_on, c_off, last, refractory, offsets, ou
                 t_last = te
         ref[i] = r
         last[i] = t_last
+
+
+@numba.njit(inline="always", cache=True, error_model="numpy")
+def _pixel_count(a, b, r, c_on, c_off, t_last, ta, span, refractory):
+    """Events of one pixel while L goes linearly from a (time ta) to b (ta + span); as _count_kernel."""
+    dl = b - a
+    if dl == 0.0:
+        return 0
+    sign = 1.0 if dl > 0.0 else -1.0
+    c = sign * (c_on if dl > 0.0 else c_off)
+    k = 0
+    while (b - (r + c)) * sign >= 0.0:
+        r += c
+        te = ta + np.int64(np.floor((r - a) / dl * span + 0.5))
+        if te - t_last >= refractory:
+            k += 1
+            t_last = te
+    return k
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _tile_count_kernel(tiles, t_ref, tb, tile, la, lb, ref, c_on, c_off, last, refractory):
+    """Events of each listed tile's pixels between its last sample (t_ref) and tb; changes nothing.
+
+    Same arithmetic as _count_kernel (la, lb may be float32: they are widened exactly to float64).
+    """
+    h, w = la.shape
+    tx = (w + tile - 1) // tile
+    counts = np.zeros(tiles.shape[0], np.int64)
+    for kk in range(tiles.shape[0]):
+        k = tiles[kk]
+        j0 = (k // tx) * tile
+        i0 = (k % tx) * tile
+        ta = t_ref[k]
+        span = np.float64(tb - ta)
+        n = 0
+        for y in range(j0, min(h, j0 + tile)):
+            for x in range(i0, min(w, i0 + tile)):
+                i = y * w + x
+                n += _pixel_count(
+                    np.float64(la[y, x]),
+                    np.float64(lb[y, x]),
+                    ref[i],
+                    c_on[i],
+                    c_off[i],
+                    last[i],
+                    ta,
+                    span,
+                    refractory,
+                )
+        counts[kk] = n
+    return counts
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _tile_emit_kernel(
+    tiles, t_ref, tb, tile, la, lb, ref, c_on, c_off, last, refractory, offsets, out_t, out_i, out_p
+):
+    """Write the events counted by _tile_count_kernel (tile kk at out_*[offsets[kk]:], pixels in raster
+    order within a tile), update ref and last, copy lb into la and set t_ref = tb for the tiles."""
+    h, w = la.shape
+    tx = (w + tile - 1) // tile
+    for kk in range(tiles.shape[0]):
+        k = tiles[kk]
+        j0 = (k // tx) * tile
+        i0 = (k % tx) * tile
+        ta = t_ref[k]
+        span = np.float64(tb - ta)
+        pos = offsets[kk]
+        for y in range(j0, min(h, j0 + tile)):
+            for x in range(i0, min(w, i0 + tile)):
+                i = y * w + x
+                a = np.float64(la[y, x])
+                b = np.float64(lb[y, x])
+                dl = b - a
+                la[y, x] = lb[y, x]
+                if dl == 0.0:
+                    continue
+                sign = 1.0 if dl > 0.0 else -1.0
+                c = sign * (c_on[i] if dl > 0.0 else c_off[i])
+                r = ref[i]
+                if (b - (r + c)) * sign < 0.0:
+                    continue
+                t_last = last[i]
+                while (b - (r + c)) * sign >= 0.0:
+                    r += c
+                    te = ta + np.int64(np.floor((r - a) / dl * span + 0.5))
+                    if te - t_last >= refractory:
+                        out_t[pos] = te
+                        out_i[pos] = i
+                        out_p[pos] = np.int8(sign)
+                        pos += 1
+                        t_last = te
+                ref[i] = r
+                last[i] = t_last
+        t_ref[k] = tb
 
 
 class LogIntensityEventEmitter:
@@ -330,6 +440,64 @@ def _max_flow_kernel(rays, depth, R_ba, t_ba, model, K, d, stride):
     return row_max.max() if rows else 0.0
 
 
+@numba.njit(parallel=True, cache=True, error_model="numpy")
+def _project_rays(rays, model, K, d):
+    """Pixel (u, v) (H, W, 2) of every ray through the lens model: where each pixel's point is at pose a."""
+    h, w = rays.shape[0], rays.shape[1]
+    out = np.empty((h, w, 2))
+    for y in numba.prange(h):
+        for x in range(w):
+            rz = np.float64(rays[y, x, 2])
+            if rz > 1e-9:
+                out[y, x, 0], out[y, x, 1] = _project(
+                    model, K, d, np.float64(rays[y, x, 0]), np.float64(rays[y, x, 1]), rz
+                )
+            else:
+                out[y, x, 0], out[y, x, 1] = np.nan, np.nan
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _tile_flow_kernel(rays, uv_a, depth, T_b_a, model, K, d, stride, tile):
+    """Per tile, the largest image motion [px] of its pixels' points (every stride-th pixel from the
+    tile's corner) when the camera moves from the tile's own last render pose to pose b.
+
+    ``T_b_a`` (n_tiles, 4, 4): pose b relative to each tile's render pose; ``uv_a`` (H, W, 2): where
+    the points are at their render pose (the projection of the rays, see _project_rays).
+    """
+    h, w = depth.shape
+    tx = (w + tile - 1) // tile
+    n_tiles = T_b_a.shape[0]
+    out = np.zeros(n_tiles)
+    for k in range(n_tiles):
+        j0 = (k // tx) * tile
+        i0 = (k % tx) * tile
+        m = 0.0
+        for y in range(j0, min(h, j0 + tile), stride):
+            for x in range(i0, min(w, i0 + tile), stride):
+                rx, ry, rz = np.float64(rays[y, x, 0]), np.float64(rays[y, x, 1]), np.float64(rays[y, x, 2])
+                z = np.float64(depth[y, x])
+                if rz <= 1e-9:
+                    continue
+                if np.isfinite(z):
+                    sc = z / rz
+                    Xa, Ya, Za = rx * sc, ry * sc, z
+                    tx_, ty_, tz_ = T_b_a[k, 0, 3], T_b_a[k, 1, 3], T_b_a[k, 2, 3]
+                else:  # a point at infinity moves with the rotation only
+                    Xa, Ya, Za = rx, ry, rz
+                    tx_, ty_, tz_ = 0.0, 0.0, 0.0
+                Xb = T_b_a[k, 0, 0] * Xa + T_b_a[k, 0, 1] * Ya + T_b_a[k, 0, 2] * Za + tx_
+                Yb = T_b_a[k, 1, 0] * Xa + T_b_a[k, 1, 1] * Ya + T_b_a[k, 1, 2] * Za + ty_
+                Zb = T_b_a[k, 2, 0] * Xa + T_b_a[k, 2, 1] * Ya + T_b_a[k, 2, 2] * Za + tz_
+                if Zb <= 1e-6:
+                    m = np.inf
+                    continue
+                ub, vb = _project(model, K, d, Xb, Yb, Zb)
+                m = max(m, np.hypot(ub - uv_a[y, x, 0], vb - uv_a[y, x, 1]))
+        out[k] = m
+    return out
+
+
 def max_flow_px(
     camera: CameraModel,
     rays: np.ndarray | PreparedRays,
@@ -400,11 +568,28 @@ class EventSimulator:
     result matches one long run statistically, not bit for bit: a render falls on every chunk end and
     the noise is drawn per chunk.
 
+    Rendering is adaptive per 16 x 16 pixel tile (``config.per_tile_renders``, the default): the
+    simulator steps through *render times* spaced so that no tile's image motion since its own last
+    render exceeds ``config.max_flow_px``, and at each render time it re-renders only the tiles that
+    would exceed the bound before the next one (every tile on a chunk end). So each pixel's log
+    intensity is sampled, and linearly interpolated, at most about ``max_flow_px`` of motion apart —
+    the ESIM criterion, applied to each pixel rather than to the fastest pixel of the image. On a
+    street drive the near road needs about 5 times more samples than the facades and the sky, so
+    this renders about a fifth of the pixels per render time. With ``per_tile_renders=False`` every
+    tile is rendered at every render time (the classic global ESIM step).
+
     Args:
         scene: the scene.
         camera: the sensor camera; rays go through its distortion model (raw pixels).
         config: simulator parameters.
         rng: the random generator (default ``numpy.random.default_rng(config.seed)``).
+
+    Attributes:
+        render_times_us: the render times (at least one tile rendered), the reset time first.
+        interval_flows_px: per interval between render times, the largest motion [px] of any tile
+            since its own last render (the bound that was enforced).
+        tiles_rendered: the number of tile renders so far (``len(render_times_us)`` times the number
+            of tiles without per-tile rendering).
     """
 
     def __init__(
@@ -429,16 +614,28 @@ class EventSimulator:
         self._rng = np.random.default_rng(self.config.seed) if rng is None else rng
         self.rays = prepare_rays(pixel_rays(camera))
         self.emitter = LogIntensityEventEmitter(camera.shape_hw, self.config, self._rng)
-        self._pose = None
-        self._depth = None
+        d = np.zeros(5)
+        d[: camera.distortion.size] = camera.distortion
+        self._lens = (_MODEL_CODE[camera.model], np.ascontiguousarray(camera.K, dtype=np.float64), d)
+        self._uv_a = _project_rays(self.rays.rays, *self._lens)
+        self._all_tiles = all_tiles(self.rays)
+        n_tiles = self._all_tiles.size
+        h, w = camera.shape_hw
+        self._log = np.empty((h, w), np.float32)  # each pixel's last sample of L
+        self._log_new = np.empty((h, w), np.float32)  # render target of the tiles being re-sampled
+        self._depth = np.empty((h, w), np.float32)  # depth of each pixel at its tile's last render
+        self._tile_pose = np.empty((n_tiles, 4, 4))  # T_world_cam of each tile's last render
+        self._tile_t = np.zeros(n_tiles, np.int64)  # time of each tile's last render
         self._dt_guess = int(self.config.max_render_interval_us)
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._t_us: int | None = None
         self.render_times_us: list[int] = []
         self.interval_flows_px: list[float] = []
+        self.tiles_rendered = 0
 
     @property
     def t_us(self) -> int | None:
-        return self.emitter.t_us
+        return self._t_us
 
     def _pose_at(self, trajectory: Trajectory, t_us: int) -> np.ndarray:
         return trajectory.interpolate(np.int64(t_us))
@@ -446,30 +643,49 @@ class EventSimulator:
     def reset(self, trajectory: Trajectory, t0_us: int) -> None:
         """Render the first image at ``t0_us`` and set every pixel's reference to it."""
         _check_trajectory(trajectory, int(t0_us), int(t0_us))
-        self._pose = self._pose_at(trajectory, t0_us)
-        log_i, self._depth = render(self.scene, self.rays, self._pose)
-        self.emitter.reset(log_i, int(t0_us))
+        pose = self._pose_at(trajectory, t0_us)
+        render_tiles_into(self.scene, self.rays, inverse(pose), self._all_tiles, self._log, self._depth, True)
+        self.emitter.reset(self._log, int(t0_us))
+        self._tile_pose[:] = pose
+        self._tile_t[:] = int(t0_us)
+        self._t_us = int(t0_us)
         self._pending = None
         self.render_times_us = [int(t0_us)]
         self.interval_flows_px = []
+        self.tiles_rendered = self._all_tiles.size
 
-    def _next_interval(self, trajectory: Trajectory, t: int, t_end: int) -> tuple[int, np.ndarray, float]:
+    def _tile_flows(self, pose: np.ndarray) -> np.ndarray:
+        """Per tile, the largest motion [px] of its points from its last render pose to ``pose``."""
+        T_b_a = np.matmul(inverse(pose), self._tile_pose)
+        return _tile_flow_kernel(
+            self.rays.rays, self._uv_a, self._depth, T_b_a, *self._lens, int(self.config.flow_stride), TILE
+        )
+
+    def _next_interval(
+        self, trajectory: Trajectory, t: int, t_end: int
+    ) -> tuple[int, np.ndarray, np.ndarray]:
+        """The next render time's step dt, pose and per-tile flows (all within the bound)."""
         cfg = self.config
         lo, hi = int(cfg.min_render_interval_us), int(cfg.max_render_interval_us)
-        left = t_end - t
-        dt = min(max(self._dt_guess, lo), hi, left)
+        dt = min(max(self._dt_guess, lo), hi, t_end - t)
         while True:
             pose = self._pose_at(trajectory, t + dt)
-            flow = max_flow_px(self.camera, self.rays, self._depth, self._pose, pose, cfg.flow_stride)
+            flows = self._tile_flows(pose)
+            flow = float(flows.max())
             if flow <= cfg.max_flow_px or dt <= lo:
                 break
             # flow grows about linearly with dt: aim 10 % below the bound so one retry suffices
             dt = max(lo, min(dt - 1, int(dt * 0.9 * cfg.max_flow_px / flow)))
-        # next guess: the interval that would reach the bound, growing at most 2x per step
-        if np.isfinite(flow):
-            grow = 2 * dt if flow <= 1e-12 else int(dt * 0.9 * cfg.max_flow_px / flow)
-            self._dt_guess = int(min(hi, max(lo, min(2 * dt, grow))))
-        return dt, pose, flow
+        return dt, pose, flows
+
+    def _update_guess(self, dt: int, rate: float) -> None:
+        """Next step: the interval in which the fastest tile reaches 90 % of the bound, at most 2 dt."""
+        cfg = self.config
+        lo, hi = int(cfg.min_render_interval_us), int(cfg.max_render_interval_us)
+        if not np.isfinite(rate):
+            return
+        grow = 2 * dt if rate <= 1e-12 else int(0.9 * cfg.max_flow_px / rate)
+        self._dt_guess = int(min(hi, max(lo, min(2 * dt, grow))))
 
     def advance(self, trajectory: Trajectory, t_end_us: int) -> EventArray:
         """Simulate from the current time to ``t_end_us``; the events of ``[t_current, t_end_us)``."""
@@ -480,7 +696,10 @@ class EventSimulator:
         if t_end <= t_start:
             raise InputError(f"t_end_us ({t_end}) must be after the simulator's current time ({t_start})")
         _check_trajectory(trajectory, t_start, t_end)
-        w, _h = self.camera.resolution_wh
+        cfg = self.config
+        w, h = self.camera.resolution_wh
+        em = self.emitter
+        refr = np.int64(cfg.refractory_us)
         chunks_t, chunks_i, chunks_p = [], [], []
         if self._pending is not None:
             chunks_t.append(self._pending[0])
@@ -489,19 +708,75 @@ class EventSimulator:
             self._pending = None
         t = t_start
         while t < t_end:
-            dt, pose, flow = self._next_interval(trajectory, t, t_end)
-            log_i, depth = render(self.scene, self.rays, pose)
-            et, ei, ep = self.emitter.step(log_i, t + dt)
-            chunks_t.append(et)
-            chunks_i.append(ei)
-            chunks_p.append(ep)
-            t += dt
-            self._pose, self._depth = pose, depth
+            dt, pose, flows = self._next_interval(trajectory, t, t_end)
+            t_new = t + dt
+            age = (t_new - self._tile_t).astype(np.float64)
+            rates = flows / age  # px per µs of each tile since its last render
+            rate = float(rates.max())
+            self._update_guess(dt, rate)
+            if t_new >= t_end or not cfg.per_tile_renders or not np.isfinite(rate):
+                tiles = self._all_tiles
+            else:
+                # re-sample the tiles that would pass the bound before the next render time
+                reach = flows + rates * min(self._dt_guess, t_end - t_new)
+                tiles = np.flatnonzero(reach > _RESAMPLE_FRACTION * cfg.max_flow_px)
+            if tiles.size:
+                render_tiles_into(
+                    self.scene, self.rays, inverse(pose), tiles, self._log_new, self._depth, True
+                )
+                counts = _tile_count_kernel(
+                    tiles,
+                    self._tile_t,
+                    np.int64(t_new),
+                    TILE,
+                    self._log,
+                    self._log_new,
+                    em._ref,
+                    em._c_on,
+                    em._c_off,
+                    em._last,
+                    refr,
+                )
+                offsets = np.zeros(tiles.size, np.int64)
+                np.cumsum(counts[:-1], out=offsets[1:])
+                total = int(offsets[-1] + counts[-1])
+                out_t = np.empty(total, np.int64)
+                out_i = np.empty(total, np.int64)
+                out_p = np.empty(total, np.int8)
+                _tile_emit_kernel(
+                    tiles,
+                    self._tile_t,
+                    np.int64(t_new),
+                    TILE,
+                    self._log,
+                    self._log_new,
+                    em._ref,
+                    em._c_on,
+                    em._c_off,
+                    em._last,
+                    refr,
+                    offsets,
+                    out_t,
+                    out_i,
+                    out_p,
+                )
+                self._tile_pose[tiles] = pose
+                self.tiles_rendered += tiles.size
+                chunks_t.append(out_t)
+                chunks_i.append(out_i)
+                chunks_p.append(out_p)
+            t = t_new
             self.render_times_us.append(t)
-            self.interval_flows_px.append(flow)
+            self.interval_flows_px.append(float(flows.max()))
+        self._t_us = t
+        em._t_us = t
+        em._log = self._log.reshape(-1).astype(np.float64)
         et = np.concatenate(chunks_t)
         ei = np.concatenate(chunks_i)
         ep = np.concatenate(chunks_p)
+        # tiles emit their own intervals: sort by time, ties by pixel (stable: deterministic)
+        order = np.argsort(et * np.int64(w * h) + ei, kind="stable")
+        et, ei, ep = et[order], ei[order], ep[order]
         at_end = et >= t_end  # crossings exactly at t_end belong to the next window
         if np.any(at_end):
             self._pending = (et[at_end], ei[at_end], ep[at_end])

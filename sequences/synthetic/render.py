@@ -177,12 +177,15 @@ def _frame_setup(kind, centre, R_world_prim, half, T_cam_world, near):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _tile_lists(tile_bounds, order, bounds):
-    ty, tx = tile_bounds.shape[0], tile_bounds.shape[1]
+def _tile_lists(tile_bounds, tiles, order, bounds):
+    """Per listed tile, the visible primitives (front to back) whose projected rectangle overlaps it."""
+    tx = tile_bounds.shape[1]
     n = order.shape[0]
-    lists = np.empty((ty * tx, max(n, 1)), np.int32)
-    counts = np.zeros(ty * tx, np.int64)
-    for k in range(ty * tx):
+    m = tiles.shape[0]
+    lists = np.empty((m, max(n, 1)), np.int32)
+    counts = np.zeros(m, np.int64)
+    for kk in range(m):
+        k = tiles[kk]
         j, i = k // tx, k % tx
         tx0, tx1 = tile_bounds[j, i, 0], tile_bounds[j, i, 1]
         ty0, ty1 = tile_bounds[j, i, 2], tile_bounds[j, i, 3]
@@ -190,9 +193,9 @@ def _tile_lists(tile_bounds, order, bounds):
         for q in range(n):
             p = order[q]
             if bounds[p, 1] >= tx0 and bounds[p, 0] <= tx1 and bounds[p, 3] >= ty0 and bounds[p, 2] <= ty1:
-                lists[k, c] = p
+                lists[kk, c] = p
                 c += 1
-        counts[k] = c
+        counts[kk] = c
     return lists, counts
 
 
@@ -280,6 +283,7 @@ def _intersect(kind, p, o_loc, half, lu, lv, lw, tmin):
 def _render_kernel(
     rays,
     tile_bounds,
+    tiles,
     lists,
     counts,
     zmin,
@@ -302,11 +306,11 @@ def _render_kernel(
 ):
     h, w = rays.shape[0], rays.shape[1]
     tx = tile_bounds.shape[1]
-    n_tiles = tile_bounds.shape[0] * tx
-    for k in numba.prange(n_tiles):
+    for kk in numba.prange(tiles.shape[0]):
+        k = tiles[kk]
         j0 = (k // tx) * TILE
         i0 = (k % tx) * TILE
-        n = counts[k]
+        n = counts[kk]
         for y in range(j0, min(h, j0 + TILE)):
             for x in range(i0, min(w, i0 + TILE)):
                 dx = np.float64(rays[y, x, 0])
@@ -319,7 +323,7 @@ def _render_kernel(
                     tmin = near / dz
                     best_z = np.inf
                     for q in range(n):
-                        p = lists[k, q]
+                        p = lists[kk, q]
                         if zmin[p] >= best_z:
                             break
                         lu, lv, lw = _local_dir(R_cam, p, dx, dy, dz)
@@ -369,22 +373,47 @@ def _as_prepared(rays_cam) -> PreparedRays:
     return rays_cam if isinstance(rays_cam, PreparedRays) else prepare_rays(rays_cam)
 
 
-def _frame(scene: Scene, prepared: PreparedRays, T_world_cam: np.ndarray, with_texture: bool):
+def _check_frame(scene: Scene, T_world_cam: np.ndarray) -> np.ndarray:
     if not isinstance(scene, Scene):
         raise InputError(f"scene must be a Scene, got {type(scene).__name__}")
     T_cam_world = inverse(check_rigid(T_world_cam, name="T_world_cam"))
     if T_cam_world.shape != (4, 4):
         raise InputError(f"T_world_cam must be a single (4, 4) pose, got {np.shape(T_world_cam)}")
-    h, w = prepared.shape_hw
-    log_i = np.empty((h, w), np.float32)
-    depth = np.empty((h, w), np.float32)
+    return T_cam_world
+
+
+def all_tiles(prepared: PreparedRays) -> np.ndarray:
+    """Indices ``row * tiles_x + col`` of every tile of ``prepared`` (int64), in raster order."""
+    ty, tx = prepared.tile_bounds.shape[:2]
+    return np.arange(ty * tx, dtype=np.int64)
+
+
+def render_tiles_into(
+    scene: Scene,
+    prepared: PreparedRays,
+    T_cam_world: np.ndarray,
+    tiles: np.ndarray,
+    log_out: np.ndarray,
+    depth_out: np.ndarray,
+    with_texture: bool = True,
+) -> None:
+    """Render only the pixels of ``tiles`` (int64 tile indices) into ``log_out`` / ``depth_out`` (H, W).
+
+    The internal fast path of :func:`render` (no input checks; ``T_cam_world`` is the inverse pose):
+    the event simulator re-renders only the tiles whose image motion needs a new sample. A pixel's
+    values do not depend on which other tiles are rendered with it.
+    """
     _c, R_cam, o_loc, bounds, zmin, order = _frame_setup(
         scene.kind, scene.centre, scene.R_world_prim, scene.half, T_cam_world, NEAR_M
     )
-    lists, counts = _tile_lists(prepared.tile_bounds, order, bounds)
+    # the parallel loop hands each thread one contiguous share of the list: deal the tiles out
+    # alternately so that each share mixes cheap (sky) and costly (near, finely textured) tiles
+    tiles = np.concatenate([tiles[0::2], tiles[1::2]])
+    lists, counts = _tile_lists(prepared.tile_bounds, tiles, order, bounds)
     _render_kernel(
         prepared.rays,
         prepared.tile_bounds,
+        tiles,
         lists,
         counts,
         zmin,
@@ -402,9 +431,17 @@ def _frame(scene: Scene, prepared: PreparedRays, T_world_cam: np.ndarray, with_t
         float(prepared.pixel_angle),
         NEAR_M,
         with_texture,
-        log_i,
-        depth,
+        log_out,
+        depth_out,
     )
+
+
+def _frame(scene: Scene, prepared: PreparedRays, T_world_cam: np.ndarray, with_texture: bool):
+    T_cam_world = _check_frame(scene, T_world_cam)
+    h, w = prepared.shape_hw
+    log_i = np.empty((h, w), np.float32)
+    depth = np.empty((h, w), np.float32)
+    render_tiles_into(scene, prepared, T_cam_world, all_tiles(prepared), log_i, depth, with_texture)
     return log_i, depth
 
 

@@ -10,7 +10,7 @@ from mapping.depth_planes import DepthPlanes
 @pytest.mark.parametrize(
     ("zmin", "zmax", "z0", "z1", "z99", "atol1", "atol99"),
     [
-        # Values quoted in docs/background/dsi-construction.md §1.3 (MVSEC and DSEC ranges), to the
+        # Values of MC-EMVS' depth planes for the MVSEC and DSEC ranges, to the
         # precision they are quoted with (half a unit of their last digit).
         (1.0, 6.5, 6.5, 6.161, 1.0085, 5e-4, 5e-5),
         (4.0, 200.0, 200.0, 134.2, 4.040, 5e-2, 5e-4),

@@ -223,7 +223,7 @@ def official(rel):
     return load_checkpoint(path)
 
 
-# background/derd-net.md, appendix "a convention check": a Gaussian peak (sigma 2 planes) at
+# A convention check of the official checkpoints: a Gaussian peak (sigma 2 planes) at
 # near-first plane k, centre 1.0, other pixels 0.2 of it; the official outputs in metres.
 CONVENTION_PROBE = {
     "dsec/dsec_half1/dsec_half1_stereo_even_model.pth": (

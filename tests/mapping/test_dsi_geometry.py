@@ -1,6 +1,6 @@
 """DSI construction (EMVS / MC-EMVS back-projection) against geometry computed from scratch.
 
-The reference rules are those of docs/background/dsi-construction.md §1: packets of 1024 events posed
+The reference rules are those of EMVS / MC-EMVS: packets of 1024 events posed
 at the middle event, one homography to the far plane Z0, a homothety about the epipole per plane,
 and EMVS' bilinear vote with its bounds rule.
 """

@@ -12,7 +12,7 @@ REFERENCE = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" 
 CAM_TO_CAM = REFERENCE / "cam_to_cam.yaml"
 CAM_TO_LIDAR = REFERENCE / "cam_to_lidar.yaml"
 
-# datasets.md §2.8, quoted to 5 decimals
+# The official zurich_city_04 calibration, quoted to 5 decimals
 T_LIDAR_CAM0 = [
     [-0.00756, -0.00637, 0.99995, 0.43405],
     [-0.99953, 0.02993, -0.00736, 0.29855],

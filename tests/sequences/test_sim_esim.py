@@ -291,3 +291,55 @@ def test_bad_inputs_raise_clear_errors():
         em.step(np.full((2, 2), np.nan), 10)
     with pytest.raises(InputError, match="T_left_right"):
         simulate_stereo(scene, CAM, CAM, np.eye(3), traj, 0, 1000)
+
+
+def ground(seed=5):
+    """A textured ground plane 1.2 m below a camera looking slightly down: motion falls with depth."""
+    tex = Texture(blocks_amp=0.9, blocks_cell=(0.4, 0.4), blocks_octaves=2, blocks_rotate=True)
+    return SceneBuilder(seed=seed).add_rect((0, 1.2, 10), (1, 0, 0), (0, 0, 1), 40, 40, tex).build()
+
+
+def forward(speed_mps, duration_us=60_000):
+    t = np.linspace(0, duration_us, 7).astype(np.int64)
+    return Trajectory(t, make_pose(np.eye(3)[None].repeat(7, 0), np.outer(t / 1e6 * speed_mps, [0, 0, 1.0])))
+
+
+CAM64 = CameraModel(np.array([[40.0, 0, 31.5], [0, 40.0, 23.5], [0, 0, 1]]), [], "none", (64, 48))
+
+
+def test_per_tile_renders_sample_every_pixel_as_often_as_needed():
+    scene, traj = ground(), forward(10.0, 100_000)
+    cfg = {**EXACT, "contrast_threshold_on": 0.05, "contrast_threshold_off": 0.05}
+    runs = {}
+    for tiled in (True, False):
+        sim = EventSimulator(scene, CAM64, EventSimConfig(per_tile_renders=tiled, **cfg))
+        sim.reset(traj, 0)
+        runs[tiled] = (sim.advance(traj, 100_000), sim)
+    (ev_t, sim_t), (ev_f, sim_f) = runs[True], runs[False]
+    n_tiles = 4 * 3
+    assert sim_f.tiles_rendered == n_tiles * len(sim_f.render_times_us)
+    # the slow (far) tiles are rendered less often than the fastest ones ...
+    assert sim_t.tiles_rendered < 0.6 * sim_f.tiles_rendered
+    # ... but never later than the flow bound allows, and the events agree with whole-image renders
+    assert max(sim_t.interval_flows_px) <= 1.0
+    assert len(ev_f) > 2000
+    assert len(ev_t) == pytest.approx(len(ev_f), rel=0.03)
+    assert np.all(np.diff(ev_t.t_us) >= 0) and ev_t.t_us.max() < 100_000
+    on_t, on_f = np.mean(ev_t.p > 0), np.mean(ev_f.p > 0)
+    assert on_t == pytest.approx(on_f, abs=0.02)
+    # per pixel, the same number of events up to about one per pixel and threshold
+    hist = [np.bincount(e.y.astype(int) * 64 + e.x, minlength=64 * 48) for e in (ev_t, ev_f)]
+    assert np.mean(np.abs(hist[0] - hist[1]) <= 1) > 0.95
+
+
+def test_event_polarity_matches_the_sign_of_the_intensity_change():
+    # one octave of 0.6 m cells at 3 m (8 px) and a 2 px slide: each pixel crosses at most one edge,
+    # so its log intensity changes monotonically and every event has the sign of that change
+    tex = Texture(blocks_amp=1.5, blocks_cell=(0.6, 0.6), blocks_octaves=1)
+    scene = SceneBuilder(seed=3).add_rect((0, 0, 3.0), (1, 0, 0), (0, 1, 0), 30, 30, tex).build()
+    traj = sliding(2.0, duration_us=100_000)  # 0.2 m / 3 m * 30 px = 2 px
+    ev = simulate_events(scene, CAM, traj, 0, 100_000, EventSimConfig(**EXACT))
+    rays = pixel_rays(CAM)
+    change = render(scene, rays, traj.interpolate(100_000))[0] - render(scene, rays, traj.interpolate(0))[0]
+    assert len(ev) > 100 and 0.2 < np.mean(ev.p > 0) < 0.8
+    np.testing.assert_array_equal(ev.p, np.sign(change[ev.y, ev.x]).astype(np.int8))

@@ -174,3 +174,28 @@ def test_bad_inputs_name_the_parameter():
     with pytest.raises(InputError, match="R_world_box"):
         SceneBuilder().add_box((0, 0, 0), (1, 1, 1), Texture(), R_world_box=2 * np.eye(3))
     assert make_pose(np.eye(3), np.zeros(3)).shape == (4, 4)
+
+
+def test_rendering_a_subset_of_tiles_gives_the_same_pixels():
+    from sequences.synthetic.render import TILE, all_tiles, render_tiles_into
+
+    scene = street_scene(seed=0, length_m=60.0)
+    pose = street_trajectory(0.1).interpolate(20_000)
+    cam = CameraModel(
+        np.array([[50.0, 0, 39.5], [0, 50.0, 29.5], [0, 0, 1]]), [-0.1, 0.02, 0, 0], "radtan", (80, 60)
+    )
+    rays = prepare_rays(pixel_rays(cam))
+    full = render(scene, rays, pose)
+    tiles = all_tiles(rays)
+    assert tiles.size == 5 * 4
+    subset = tiles[[0, 3, 7, 12, 19]]
+    log_i = np.full((60, 80), -99.0, np.float32)
+    depth = np.full((60, 80), -99.0, np.float32)
+    render_tiles_into(scene, rays, np.linalg.inv(pose), subset, log_i, depth)
+    mask = np.zeros((60, 80), bool)
+    for k in subset:
+        j, i = divmod(int(k), 5)
+        mask[j * TILE : (j + 1) * TILE, i * TILE : (i + 1) * TILE] = True
+    np.testing.assert_array_equal(log_i[mask], full[0][mask])
+    np.testing.assert_array_equal(depth[mask], full[1][mask])
+    assert np.all(log_i[~mask] == -99.0) and np.all(depth[~mask] == -99.0)
