@@ -1,0 +1,82 @@
+"""``slam-train`` end to end on a small simulated street: both ensemble members, their sidecars and the
+training log; an existing --out is refused."""
+
+import json
+
+import numpy as np
+import torch
+
+from mapping.derdnet import DerdNet, load_checkpoint
+from slam.cli.train import main
+
+torch.set_num_threads(1)
+
+
+def test_slam_train_writes_both_members_and_refuses_an_existing_out(small_street_root, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["--sequences", str(small_street_root), "--out", str(out), "--epochs", "1", "--batch-size", "8",
+            "--max-batches", "2", "--num-planes", "40", "--val-every", "2", "--threads", "1",
+            "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "even_model.json",
+        "even_model.pth",
+        "odd_model.json",
+        "odd_model.pth",
+        "training_log.json",
+    ]
+    name = small_street_root.name
+    for member, train_dsis, val_dsis in [("even", [0], [2]), ("odd", [1], [])]:
+        payload = torch.load(out / f"{member}_model.pth", weights_only=True)
+        assert set(payload) == {"model_state_dict", "optimizer_state_dict"}
+        DerdNet(3, 1).load_state_dict(payload["model_state_dict"], strict=True)
+        ckpt = load_checkpoint(out / f"{member}_model.pth")
+        md = ckpt.metadata
+        assert (md.num_planes, md.zmin_m, md.zmax_m, md.spacing, md.radius, md.outputs) == (
+            40, 4.0, 50.0, "inverse", 3, 1,
+        )  # fmt: skip
+        training = md.extra["training"]
+        assert training["member"] == member and training["sequences"] == [name]
+        assert training["split"]["train"] == {name: train_dsis}
+        assert training["split"]["val"] == ({name: val_dsis} if val_dsis else {})
+        assert name in md.trained_on and f"{member}-indexed" in md.trained_on
+    log = json.loads((out / "training_log.json").read_text())
+    assert set(log["members"]) == {"even", "odd"}
+    even = log["members"]["even"]["history"][0]
+    assert even["steps"] == 2 and np.isfinite(even["train_loss"]) and np.isfinite(even["val_mae_m"])
+    assert log["members"]["odd"]["history"][0]["val_loss"] is None  # one odd DSI: nothing to validate on
+    assert log["samples"]["per_sequence"][name]["windows_used"] == 3
+    assert "even: epoch 1 kept" in capsys.readouterr().out
+
+    before = (out / "even_model.pth").read_bytes()
+    assert main(args) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert (out / "even_model.pth").read_bytes() == before
+
+
+def test_slam_train_needs_sequences_or_a_fold(tmp_path, capsys):
+    assert main(["--out", str(tmp_path / "a")]) == 2
+    assert "--sequences" in capsys.readouterr().err
+    assert (
+        main(["--config", "configs/training/mvsec_cross_validation.yaml", "--out", str(tmp_path / "b")]) == 2
+    )
+    assert "--fold" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_slam_train_with_a_preset_and_overrides(small_street_root, tmp_path):
+    out = tmp_path / "preset"
+    args = ["--config", "configs/training/synthetic_street.yaml", "--sequences", str(small_street_root),
+            "--out", str(out), "--member", "odd", "--multipixel", "--epochs", "1", "--max-batches", "1",
+            "--num-planes", "40", "--threads", "1", "--cache-samples", "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    assert (out / "odd_model.pth").is_file() and not (out / "even_model.pth").exists()
+    assert len(list((out / "samples").glob("*.npz"))) == 1
+    ckpt = load_checkpoint(out / "odd_model.pth")
+    assert ckpt.net.outputs == 9 and ckpt.metadata.num_planes == 40
+    log = json.loads((out / "training_log.json").read_text())
+    assert log["protocol"]["name"] == "synthetic_street"
+    assert log["protocol"]["data"]["multipixel"] is True
+    cap = log["protocol"]["data"]["max_samples_per_dsi"]
+    assert 0 < log["samples"]["total"] <= 3 * cap  # the preset's per-DSI cap applies
+    assert log["members"]["odd"]["history"][0]["steps"] == 1
