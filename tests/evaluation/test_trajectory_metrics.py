@@ -104,3 +104,20 @@ def test_reproduces_es_ptam_mvsec_indoor_flying1_sim3():
     est = read_tum(folder / "stamped_traj_estimate.txt")
     res = trajectory_errors(est, gt, alignment="sim3")
     assert res.ate_m.rmse == pytest.approx(0.1095, abs=5e-4)
+
+
+def test_report_figures_are_written(tmp_path):
+    import cv2
+
+    from evaluation.trajectory_plots import plot_errors_over_time, plot_top_view
+
+    gt = curved_trajectory()
+    rng = np.random.default_rng(5)
+    noisy = np.stack([T @ exp_se3(rng.normal(0, 0.01, 6)) for T in gt.T_world_body])
+    res = trajectory_errors(Trajectory(gt.t_us, noisy), gt)
+    for path in (
+        plot_top_view(gt, res, tmp_path / "top.png"),
+        plot_errors_over_time(res, tmp_path / "err.png"),
+    ):
+        image = cv2.imread(str(path))
+        assert image is not None and image.shape[0] > 300 and image.std() > 10  # a drawn figure, not blank
