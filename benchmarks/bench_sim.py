@@ -6,7 +6,8 @@ Runs, in one process:
 2. ``sim_640``: 1 s (``--seconds``) of the street drive with the DSEC zurich_city_04 left camera
    (640x480, radtan): renders/s, events/s (per wall second), the event rate of the scene (per simulated
    second) and the real-time factor (simulated seconds per wall second);
-3. ``sim_320``: the same at 320x240 (intrinsics halved);
+3. ``sim_320``: the same at 320x240 (intrinsics halved); ``--compare-full`` adds ``sim_640_full``, 640x480
+   with ``per_tile_renders=False`` (every tile at every render time, the classic ESIM step);
 4. ``naive``: a brute-force pure-NumPy ray caster (every ray against every primitive, depth only) of the
    same frame at 80x60, against the numba depth render of that frame, measured here; both must agree.
 
@@ -28,6 +29,8 @@ import numpy as np
 from geometry.camera import CameraModel
 from sequences.synthetic import (
     EventSimConfig,
+    EventSimResult,
+    EventSimulator,
     load_camera_preset,
     pixel_rays,
     prepare_rays,
@@ -109,17 +112,26 @@ def best_of(fn, repeats: int) -> float:
     return best
 
 
-def bench_sim(scene, camera, trajectory, seconds: float, label: str) -> dict:
-    cfg = EventSimConfig(seed=0)
+def bench_sim(scene, camera, trajectory, seconds: float, label: str, per_tile: bool = True) -> dict:
+    cfg = EventSimConfig(seed=0, per_tile_renders=per_tile)
     simulate(scene, camera, trajectory, 0, 2_000, cfg)  # warm-up (numba cache, first-call costs)
     t = time.perf_counter()
-    res = simulate(scene, camera, trajectory, 0, round(seconds * 1e6), cfg)
+    cpu = time.process_time()
+    sim = EventSimulator(scene, camera, cfg)  # what simulate() runs, keeping the tile statistics
+    sim.reset(trajectory, 0)
+    events = sim.advance(trajectory, round(seconds * 1e6))
     wall = time.perf_counter() - t
+    cpu = time.process_time() - cpu
+    res = EventSimResult(
+        events, np.asarray(sim.render_times_us, np.int64), np.asarray(sim.interval_flows_px, np.float64)
+    )
     n_render = len(res.render_times_us)
+    n_tiles = sim.rays.tile_bounds.shape[0] * sim.rays.tile_bounds.shape[1]
     out = {
         "resolution": f"{camera.resolution_wh[0]}x{camera.resolution_wh[1]}",
         "sim_seconds": seconds,
         "wall_s": round(wall, 2),
+        "cpu_s": round(cpu, 2),  # all threads; less sensitive than wall_s to other jobs on the cores
         "renders": n_render,
         "renders_per_s": round(n_render / wall, 1),
         "mean_render_interval_us": round(float(np.mean(np.diff(res.render_times_us))), 1),
@@ -128,6 +140,8 @@ def bench_sim(scene, camera, trajectory, seconds: float, label: str) -> dict:
         "scene_event_rate_per_sim_s": round(len(res.events) / seconds),
         "real_time_factor": round(seconds / wall, 4),
         "max_interval_flow_px": round(float(res.max_flow_px.max()), 3),
+        "per_tile_renders": per_tile,
+        "tiles_per_render": round(sim.tiles_rendered / (n_render * n_tiles), 3),
     }
     print(f"[{label}] " + ", ".join(f"{k} {v}" for k, v in out.items()), flush=True)
     return out
@@ -137,6 +151,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=1.0, help="simulated seconds per case (default 1)")
     ap.add_argument("--quick", action="store_true", help="0.1 s per case (smoke run)")
+    ap.add_argument(
+        "--compare-full",
+        action="store_true",
+        help="also run 640x480 with per_tile_renders=False (whole-image renders, the old ESIM step)",
+    )
     args = ap.parse_args()
     seconds = 0.1 if args.quick else args.seconds
 
@@ -168,6 +187,11 @@ def main() -> None:
 
     r640 = bench_sim(scene, rig.left, traj, seconds, "sim_640")
     r320 = bench_sim(scene, scaled(rig.left, 0.5), traj, seconds, "sim_320")
+    full = (
+        bench_sim(scene, rig.left, traj, seconds, "sim_640_full", per_tile=False)
+        if args.compare_full
+        else None
+    )
     sim_s_per_10s = 2 * 10.0 / r640["real_time_factor"]
     print(f"[extrapolated] 10 s stereo street at 640x480: {sim_s_per_10s:.0f} s wall", flush=True)
     summary = {
@@ -180,9 +204,14 @@ def main() -> None:
         "events_per_s_320": r320["events_per_wall_s"],
         "naive_numpy_over_numba_depth_80x60": round(ratio, 1),
         "naive_agreement": round(agree, 4),
+        "tiles_per_render_640": r640["tiles_per_render"],
         "sim_s_per_10s_street": round(sim_s_per_10s, 1),
         "sim_seconds": seconds,
     }
+    if full is not None:
+        summary["real_time_factor_640_full_renders"] = full["real_time_factor"]
+        summary["events_per_sim_s_640_full_renders"] = full["scene_event_rate_per_sim_s"]
+        summary["sim_s_per_10s_street_full_renders"] = round(2 * 10.0 / full["real_time_factor"], 1)
     print(json.dumps(summary))
 
 

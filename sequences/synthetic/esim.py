@@ -8,6 +8,11 @@ The model (after Rebecq et al., "ESIM: an Open Event Camera Simulator", CoRL 201
   candidate time, the largest image motion of any pixel is computed exactly (points re-projected
   through the lens model); the interval shrinks until that flow is at most ``max_flow_px`` (default
   1 px). Between two renders ``L`` is taken as linear in time at every pixel.
+* The bound is kept per 16 x 16 pixel tile (``EventSimConfig.per_tile_renders``, default on): each
+  tile is re-rendered only when its own motion since its last render would pass the bound, so slow
+  regions (far facades, sky) are sampled about as many times per pixel of motion as the fastest
+  ones (the near road) rather than several times more often. Every pixel's consecutive samples are
+  still at most ``max_flow_px`` of motion apart; see :class:`EventSimulator`.
 * Each pixel keeps a reference level ``ref``; whenever ``L`` reaches ``ref + C_on`` (``ref - C_off``) it
   emits an ON (OFF) event at the linearly interpolated crossing time and moves ``ref`` by that
   threshold, once per crossing (a change of 3 C gives 3 events at 3 distinct times).
@@ -179,99 +184,92 @@ def _emit_kernel(la, lb, ta, tb, ref, c_on, c_off, last, refractory, offsets, ou
         last[i] = t_last
 
 
-@numba.njit(inline="always", cache=True, error_model="numpy")
-def _pixel_count(a, b, r, c_on, c_off, t_last, ta, span, refractory):
-    """Events of one pixel while L goes linearly from a (time ta) to b (ta + span); as _count_kernel."""
-    dl = b - a
-    if dl == 0.0:
-        return 0
-    sign = 1.0 if dl > 0.0 else -1.0
-    c = sign * (c_on if dl > 0.0 else c_off)
-    k = 0
-    while (b - (r + c)) * sign >= 0.0:
-        r += c
-        te = ta + np.int64(np.floor((r - a) / dl * span + 0.5))
-        if te - t_last >= refractory:
-            k += 1
-            t_last = te
-    return k
-
-
 @numba.njit(cache=True, error_model="numpy")
-def _tile_count_kernel(tiles, t_ref, tb, tile, la, lb, ref, c_on, c_off, last, refractory):
-    """Events of each listed tile's pixels between its last sample (t_ref) and tb; changes nothing.
+def _tile_count_kernel(tiles, t_ref, tb, tile, la, lb, ref, c_on, c_off, last, refractory, active, slot):
+    """Find the pixels of the listed tiles whose L crosses a threshold between the tile's last sample
+    (time t_ref) and tb; changes no state.
 
-    Same arithmetic as _count_kernel (la, lb may be float32: they are widened exactly to float64).
+    Writes their flat indices to ``active[:n]`` and their tile's position in ``tiles`` to ``slot[:n]``
+    and returns ``(n, events)``. Same arithmetic as _count_kernel (la, lb may be float32: they are
+    widened exactly to float64).
     """
     h, w = la.shape
     tx = (w + tile - 1) // tile
-    counts = np.zeros(tiles.shape[0], np.int64)
+    n = 0
+    total = 0
     for kk in range(tiles.shape[0]):
         k = tiles[kk]
         j0 = (k // tx) * tile
         i0 = (k % tx) * tile
         ta = t_ref[k]
         span = np.float64(tb - ta)
-        n = 0
-        for y in range(j0, min(h, j0 + tile)):
-            for x in range(i0, min(w, i0 + tile)):
-                i = y * w + x
-                n += _pixel_count(
-                    np.float64(la[y, x]),
-                    np.float64(lb[y, x]),
-                    ref[i],
-                    c_on[i],
-                    c_off[i],
-                    last[i],
-                    ta,
-                    span,
-                    refractory,
-                )
-        counts[kk] = n
-    return counts
-
-
-@numba.njit(cache=True, error_model="numpy")
-def _tile_emit_kernel(
-    tiles, t_ref, tb, tile, la, lb, ref, c_on, c_off, last, refractory, offsets, out_t, out_i, out_p
-):
-    """Write the events counted by _tile_count_kernel (tile kk at out_*[offsets[kk]:], pixels in raster
-    order within a tile), update ref and last, copy lb into la and set t_ref = tb for the tiles."""
-    h, w = la.shape
-    tx = (w + tile - 1) // tile
-    for kk in range(tiles.shape[0]):
-        k = tiles[kk]
-        j0 = (k // tx) * tile
-        i0 = (k % tx) * tile
-        ta = t_ref[k]
-        span = np.float64(tb - ta)
-        pos = offsets[kk]
         for y in range(j0, min(h, j0 + tile)):
             for x in range(i0, min(w, i0 + tile)):
                 i = y * w + x
                 a = np.float64(la[y, x])
                 b = np.float64(lb[y, x])
                 dl = b - a
-                la[y, x] = lb[y, x]
                 if dl == 0.0:
                     continue
                 sign = 1.0 if dl > 0.0 else -1.0
                 c = sign * (c_on[i] if dl > 0.0 else c_off[i])
                 r = ref[i]
                 if (b - (r + c)) * sign < 0.0:
-                    continue
+                    continue  # most pixels: no crossing
+                active[n] = i
+                slot[n] = kk
+                n += 1
                 t_last = last[i]
                 while (b - (r + c)) * sign >= 0.0:
                     r += c
                     te = ta + np.int64(np.floor((r - a) / dl * span + 0.5))
                     if te - t_last >= refractory:
-                        out_t[pos] = te
-                        out_i[pos] = i
-                        out_p[pos] = np.int8(sign)
-                        pos += 1
+                        total += 1
                         t_last = te
-                ref[i] = r
-                last[i] = t_last
+    return n, total
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _tile_emit_kernel(
+    tiles, t_ref, tb, tile, la, lb, ref, c_on, c_off, last, refractory, active, slot, n, out_t, out_i, out_p
+):
+    """Write the events of the ``n`` pixels found by _tile_count_kernel (in that order), update their
+    ref and last, then copy lb into la and set t_ref = tb over the listed tiles."""
+    h, w = la.shape
+    tx = (w + tile - 1) // tile
+    pos = 0
+    for q in range(n):
+        i = active[q]
+        y = i // w
+        x = i - y * w
+        ta = t_ref[tiles[slot[q]]]
+        span = np.float64(tb - ta)
+        a = np.float64(la[y, x])
+        b = np.float64(lb[y, x])
+        dl = b - a
+        sign = 1.0 if dl > 0.0 else -1.0
+        c = sign * (c_on[i] if dl > 0.0 else c_off[i])
+        r = ref[i]
+        t_last = last[i]
+        while (b - (r + c)) * sign >= 0.0:
+            # one event per threshold crossing; the reference moves even when the event is dropped
+            r += c
+            te = ta + np.int64(np.floor((r - a) / dl * span + 0.5))
+            if te - t_last >= refractory:
+                out_t[pos] = te
+                out_i[pos] = i
+                out_p[pos] = np.int8(sign)
+                pos += 1
+                t_last = te
+        ref[i] = r
+        last[i] = t_last
+    for kk in range(tiles.shape[0]):
+        k = tiles[kk]
+        j0 = (k // tx) * tile
+        i0 = (k % tx) * tile
+        for y in range(j0, min(h, j0 + tile)):
+            for x in range(i0, min(w, i0 + tile)):
+                la[y, x] = lb[y, x]
         t_ref[k] = tb
 
 
@@ -469,10 +467,13 @@ def _tile_flow_kernel(rays, uv_a, depth, T_b_a, model, K, d, stride, tile):
     tx = (w + tile - 1) // tile
     n_tiles = T_b_a.shape[0]
     out = np.zeros(n_tiles)
-    for k in range(n_tiles):
+    for k in range(n_tiles):  # serial: on shared cores, small parallel loops lose to their barriers
         j0 = (k // tx) * tile
         i0 = (k % tx) * tile
-        m = 0.0
+        r00, r01, r02, t0 = T_b_a[k, 0, 0], T_b_a[k, 0, 1], T_b_a[k, 0, 2], T_b_a[k, 0, 3]
+        r10, r11, r12, t1 = T_b_a[k, 1, 0], T_b_a[k, 1, 1], T_b_a[k, 1, 2], T_b_a[k, 1, 3]
+        r20, r21, r22, t2 = T_b_a[k, 2, 0], T_b_a[k, 2, 1], T_b_a[k, 2, 2], T_b_a[k, 2, 3]
+        m2 = 0.0  # squared flow: one square root per tile
         for y in range(j0, min(h, j0 + tile), stride):
             for x in range(i0, min(w, i0 + tile), stride):
                 rx, ry, rz = np.float64(rays[y, x, 0]), np.float64(rays[y, x, 1]), np.float64(rays[y, x, 2])
@@ -482,19 +483,21 @@ def _tile_flow_kernel(rays, uv_a, depth, T_b_a, model, K, d, stride, tile):
                 if np.isfinite(z):
                     sc = z / rz
                     Xa, Ya, Za = rx * sc, ry * sc, z
-                    tx_, ty_, tz_ = T_b_a[k, 0, 3], T_b_a[k, 1, 3], T_b_a[k, 2, 3]
+                    Xb = r00 * Xa + r01 * Ya + r02 * Za + t0
+                    Yb = r10 * Xa + r11 * Ya + r12 * Za + t1
+                    Zb = r20 * Xa + r21 * Ya + r22 * Za + t2
                 else:  # a point at infinity moves with the rotation only
-                    Xa, Ya, Za = rx, ry, rz
-                    tx_, ty_, tz_ = 0.0, 0.0, 0.0
-                Xb = T_b_a[k, 0, 0] * Xa + T_b_a[k, 0, 1] * Ya + T_b_a[k, 0, 2] * Za + tx_
-                Yb = T_b_a[k, 1, 0] * Xa + T_b_a[k, 1, 1] * Ya + T_b_a[k, 1, 2] * Za + ty_
-                Zb = T_b_a[k, 2, 0] * Xa + T_b_a[k, 2, 1] * Ya + T_b_a[k, 2, 2] * Za + tz_
+                    Xb = r00 * rx + r01 * ry + r02 * rz
+                    Yb = r10 * rx + r11 * ry + r12 * rz
+                    Zb = r20 * rx + r21 * ry + r22 * rz
                 if Zb <= 1e-6:
-                    m = np.inf
+                    m2 = np.inf
                     continue
                 ub, vb = _project(model, K, d, Xb, Yb, Zb)
-                m = max(m, np.hypot(ub - uv_a[y, x, 0], vb - uv_a[y, x, 1]))
-        out[k] = m
+                du = ub - uv_a[y, x, 0]
+                dv = vb - uv_a[y, x, 1]
+                m2 = max(m2, du * du + dv * dv)
+        out[k] = np.sqrt(m2)
     return out
 
 
@@ -626,6 +629,8 @@ class EventSimulator:
         self._depth = np.empty((h, w), np.float32)  # depth of each pixel at its tile's last render
         self._tile_pose = np.empty((n_tiles, 4, 4))  # T_world_cam of each tile's last render
         self._tile_t = np.zeros(n_tiles, np.int64)  # time of each tile's last render
+        self._active = np.empty(h * w, np.int64)  # pixels with a threshold crossing in a step
+        self._slot = np.empty(h * w, np.int64)  # their tile's position in the step's tile list
         self._dt_guess = int(self.config.max_render_interval_us)
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._t_us: int | None = None
@@ -724,42 +729,13 @@ class EventSimulator:
                 render_tiles_into(
                     self.scene, self.rays, inverse(pose), tiles, self._log_new, self._depth, True
                 )
-                counts = _tile_count_kernel(
-                    tiles,
-                    self._tile_t,
-                    np.int64(t_new),
-                    TILE,
-                    self._log,
-                    self._log_new,
-                    em._ref,
-                    em._c_on,
-                    em._c_off,
-                    em._last,
-                    refr,
-                )
-                offsets = np.zeros(tiles.size, np.int64)
-                np.cumsum(counts[:-1], out=offsets[1:])
-                total = int(offsets[-1] + counts[-1])
+                args = (tiles, self._tile_t, np.int64(t_new), TILE, self._log, self._log_new)
+                state = (em._ref, em._c_on, em._c_off, em._last, refr, self._active, self._slot)
+                n_active, total = _tile_count_kernel(*args, *state)
                 out_t = np.empty(total, np.int64)
                 out_i = np.empty(total, np.int64)
                 out_p = np.empty(total, np.int8)
-                _tile_emit_kernel(
-                    tiles,
-                    self._tile_t,
-                    np.int64(t_new),
-                    TILE,
-                    self._log,
-                    self._log_new,
-                    em._ref,
-                    em._c_on,
-                    em._c_off,
-                    em._last,
-                    refr,
-                    offsets,
-                    out_t,
-                    out_i,
-                    out_p,
-                )
+                _tile_emit_kernel(*args, *state, n_active, out_t, out_i, out_p)
                 self._tile_pose[tiles] = pose
                 self.tiles_rendered += tiles.size
                 chunks_t.append(out_t)

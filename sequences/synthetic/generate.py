@@ -40,7 +40,7 @@ from sequences.synthetic.esim import EventSimConfig, EventSimulator, ground_trut
 from sequences.synthetic.scene import Scene, room_scene, room_trajectory, street_scene, street_trajectory
 from sequences.tum import write_tum
 
-GENERATOR_VERSION = 1  # bump when the output of the same spec changes (invalidates caches)
+GENERATOR_VERSION = 2  # bump when the output of the same spec changes (invalidates caches)
 START_US = 1_000_000  # simulated clock of the first event; DSEC-like t_offset
 _PROTOCOLS = {
     # depth range (DERD-Net), DSI windows (duration, step, reference view), GT rate

@@ -11,6 +11,10 @@ Each frame:
 3. each pixel walks its tile's list front to back, keeps the nearest hit (z-buffer) and stops when the
    next primitive starts behind it; only the winning hit evaluates its texture and shading.
 
+:func:`render_tiles_into` renders only a list of tiles into existing buffers (the event simulator
+re-renders only the tiles whose motion needs a new sample); a pixel's values never depend on which
+other tiles are rendered with it.
+
 Rays are the directions of the raw (distorted) sensor pixels, so the images live on the sensor grid
 and simulated events come out in raw pixel coordinates, as a real camera's do.
 """
