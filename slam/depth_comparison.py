@@ -1,0 +1,646 @@
+"""The DERD-Net paper's depth comparison on one sequence (its Tables 2/8/9 and Fig. 3, for our data).
+
+For every window with ground truth the stereo (fused) and monocular (left) DSIs are built ONCE, then
+each method is evaluated on the pixel sets of the two filters ``F_orig`` and ``F_denser``:
+
+========================== ============================================================================
+method id                  what it is
+========================== ============================================================================
+``argmax``                 (MC-)EMVS argmax (:func:`mapping.argmax_depth`, median filter included)
+``argmax_mf``              the same grown by the 4-neighbour morphological filter ("+ MF")
+``derdnet_member``         DERD-Net single-pixel, the FIRST (even) ensemble member alone ("without EL")
+``derdnet``                DERD-Net single-pixel, all members averaged (the paper's default)
+``derdnet_multipixel_member`` / ``derdnet_multipixel``: the same with the 3x3 multi-pixel networks
+========================== ============================================================================
+
+Estimates and ground truth are pooled over the windows per (camera setup, method, filter) and the
+ten metrics are computed once on the pool (:func:`evaluation.compute_depth_metrics`: estimates are
+already clipped to the checkpoint's [zmin, zmax] by the network output mapping; GT is NOT clipped).
+``n_points`` is the number of pixels that received a depth, with or without GT (the paper's #Points).
+
+Deviation from the reference, on purpose: a multi-pixel depth map averages overlapping 3x3
+predictions and each pixel of the map is evaluated ONCE; the reference counts every one of the 9
+outputs of every selected pixel as its own entry (overlapping pixels several times). Its #Points,
+the size of the 3x3 dilation of the selection, equals ours.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Sequence as SequenceOf
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from core.errors import ConfigError, InputError
+from evaluation import DSEC_BAD_PIX, MVSEC_BAD_PIX, DepthMetrics, StereoConstants, compute_depth_metrics
+from mapping import ArgmaxDepthConfig, DepthPlanes, Dsi, argmax_depth, morphological_filter, pixel_filter
+from mapping.derdnet import (
+    DerdNetCheckpoint,
+    extract_sub_dsis,
+    load_checkpoint,
+    merge_neighbourhoods,
+    normalised_to_depth,
+    resolve_device,
+    selected_pixels,
+    selection_mask,
+    thread_limit,
+)
+from mapping.derdnet.inference import DEFAULT_BATCH_SIZE
+from sequences.registry import DSEC_DRIVES, MVSEC_SEQUENCES
+from sequences.sequence import Sequence
+from slam.window_dsi import DsiConfig, WindowDsiBuilder
+
+CameraSetup = Literal["stereo", "monocular"]
+CAMERA_SETUPS: tuple[str, ...] = ("stereo", "monocular")
+FILTERS: tuple[str, ...] = ("orig", "denser")
+METHODS: tuple[str, ...] = (
+    "argmax",
+    "argmax_mf",
+    "derdnet_member",
+    "derdnet",
+    "derdnet_multipixel_member",
+    "derdnet_multipixel",
+)
+# The weight group each DERD-Net method needs, and whether it averages all members.
+_DERD_METHODS: dict[str, tuple[str, bool]] = {
+    "derdnet_member": ("single", False),
+    "derdnet": ("single", True),
+    "derdnet_multipixel_member": ("multi", False),
+    "derdnet_multipixel": ("multi", True),
+}
+_EXPECTED_OUTPUTS = {"single": 1, "multi": 9}
+
+
+def method_label(method: str, cameras: str) -> str:
+    """The paper's name of a method (``EMVS`` is the monocular argmax, ``MC-EMVS`` the stereo one)."""
+    argmax = "MC-EMVS" if cameras == "stereo" else "EMVS"
+    return {
+        "argmax": argmax,
+        "argmax_mf": f"{argmax} + MF",
+        "derdnet_member": "DERD-Net without EL",
+        "derdnet": "DERD-Net",
+        "derdnet_multipixel_member": "DERD-Net multi-pixel without EL",
+        "derdnet_multipixel": "DERD-Net multi-pixel",
+    }[method]
+
+
+def modality_label(cameras: str, filter_name: str) -> str:
+    """The paper's modality cell, e.g. ``stereo + F_orig``."""
+    return f"{cameras} + F_{filter_name}"
+
+
+@dataclass(frozen=True, eq=False)
+class ComparisonWeights:
+    """DERD-Net ensembles of the comparison: each group holds its members, the first is the "even" one.
+
+    Attributes:
+        single: single-pixel members for stereo DSIs (empty: no single-pixel rows).
+        multi: multi-pixel (9-output) members for stereo DSIs (empty: no multi-pixel rows).
+        single_monocular, multi_monocular: members for monocular DSIs; None uses the stereo ones
+            (the report says so: the official MVSEC release has no monocular weights).
+
+    A group with one member gives only the member ("without EL") row, not the ensemble row.
+    """
+
+    single: tuple[DerdNetCheckpoint, ...] = ()
+    multi: tuple[DerdNetCheckpoint, ...] = ()
+    single_monocular: tuple[DerdNetCheckpoint, ...] | None = None
+    multi_monocular: tuple[DerdNetCheckpoint, ...] | None = None
+
+    @classmethod
+    def load(
+        cls,
+        single: SequenceOf[str | Path] = (),
+        multi: SequenceOf[str | Path] = (),
+        single_monocular: SequenceOf[str | Path] | None = None,
+        multi_monocular: SequenceOf[str | Path] | None = None,
+    ) -> ComparisonWeights:
+        """Load checkpoints (official or ours, :func:`mapping.derdnet.load_checkpoint`) from paths."""
+
+        def group(paths):
+            return None if paths is None else tuple(load_checkpoint(p) for p in paths)
+
+        return cls(group(single) or (), group(multi) or (), group(single_monocular), group(multi_monocular))
+
+    def members(self, cameras: str, kind: str) -> tuple[DerdNetCheckpoint, ...]:
+        """The members of group ``kind`` (``"single"`` / ``"multi"``) used on ``cameras`` DSIs."""
+        stereo = self.single if kind == "single" else self.multi
+        if cameras == "stereo":
+            return stereo
+        mono = self.single_monocular if kind == "single" else self.multi_monocular
+        return stereo if mono is None else mono
+
+    @property
+    def empty(self) -> bool:
+        return not (self.single or self.multi or self.single_monocular or self.multi_monocular)
+
+    def sources(self) -> dict[str, list[str]]:
+        """Group name -> checkpoint sources, for reports (``*_monocular`` only when given)."""
+        out = {"single": [c.source for c in self.single], "multi": [c.source for c in self.multi]}
+        for name in ("single_monocular", "multi_monocular"):
+            group = getattr(self, name)
+            if group is not None:
+                out[name] = [c.source for c in group]
+        return out
+
+
+def default_weights() -> ComparisonWeights:
+    """The weights shipped with the toolkit. None are installed yet, so this always raises.
+
+    Raises:
+        ConfigError: naming the flags that pass weights explicitly.
+    """
+    raise ConfigError(
+        "no shipped DERD-Net weights are installed yet; pass --weights-single EVEN ODD and/or "
+        "--weights-multi EVEN ODD (any compatible checkpoints, e.g. the official DERD-Net ones), "
+        "optionally --weights-single-mono EVEN ODD for monocular DSIs"
+    )
+
+
+@dataclass(frozen=True)
+class ComparisonConfig:
+    """How the comparison builds DSIs, selects pixels and runs the networks.
+
+    Attributes:
+        num_planes: D of the DSIs (must match the checkpoints').
+        voting, fusion: DSI votes and stereo fusion (:class:`slam.window_dsi.DsiConfig`).
+        max_confidence: 8-bit confidence scale pin of the pixel selection (0 = per-DSI max).
+        median_size: the argmax baseline's median filter window (MC-EMVS: 5).
+        gt_max_dt_us: largest |t_gt - t_ref| [µs] for a window's ground truth; None = half the
+            protocol's window step.
+        batch_size: Sub-DSIs per forward pass.
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
+        num_threads: torch / numba threads during the run (None: leave as they are).
+    """
+
+    num_planes: int = 100
+    voting: Literal["bilinear", "nearest"] = "bilinear"
+    fusion: str = "harmonic"
+    max_confidence: float = 0.0
+    median_size: int = 5
+    gt_max_dt_us: int | None = None
+    batch_size: int = DEFAULT_BATCH_SIZE
+    device: str = "cpu"
+    num_threads: int | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class WindowMaps:
+    """Everything one window contributed, kept for figures (only for the windows asked for).
+
+    Attributes:
+        t_ref_us: reference time.
+        gt_m: (H, W) float32 ground-truth depth [m], NaN = none.
+        confidence: setup -> (H, W) float32 ray-density maximum of its DSI.
+        selection: (setup, filter) -> (H, W) bool DERD-Net pixel selection.
+        depth_m: (setup, method, filter) -> (H, W) float32 depth [m], NaN = no estimate.
+    """
+
+    t_ref_us: int
+    gt_m: np.ndarray
+    confidence: dict[str, np.ndarray]
+    selection: dict[tuple[str, str], np.ndarray]
+    depth_m: dict[tuple[str, str, str], np.ndarray]
+
+
+@dataclass(frozen=True, eq=False)
+class DepthComparison:
+    """The comparison's result.
+
+    Attributes:
+        sequence, dataset: the sequence name and its protocol (``"dsec"`` / ``"mvsec"``).
+        planes: the DSIs' depth planes.
+        config: the run's configuration.
+        bad_pix: baseline and focal length used by bad-pix.
+        windows_us: reference times [µs] of the evaluated windows.
+        skipped_us: reference times of windows without ground truth (not evaluated, not counted).
+        metrics: (setup, method, filter) -> metrics pooled over the windows, in METHODS order.
+        weights: the checkpoint sources per weight group.
+        maps: per-window maps of the windows asked for (figures).
+        timings_s: wall-clock seconds per stage.
+    """
+
+    sequence: str
+    dataset: str
+    planes: DepthPlanes
+    config: ComparisonConfig
+    bad_pix: StereoConstants
+    windows_us: tuple[int, ...]
+    skipped_us: tuple[int, ...]
+    metrics: dict[tuple[str, str, str], DepthMetrics]
+    weights: dict[str, list[str]]
+    maps: tuple[WindowMaps, ...] = ()
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def length_unit(self) -> str:
+        """The paper's unit of mean / median error: cm for MVSEC-like data, m for DSEC-like."""
+        return "cm" if self.dataset == "mvsec" else "m"
+
+    @property
+    def camera_setups(self) -> tuple[str, ...]:
+        return tuple(s for s in CAMERA_SETUPS if any(k[0] == s for k in self.metrics))
+
+    def rows(self, cameras: str) -> list[tuple[str, str, DepthMetrics]]:
+        """(method, filter, metrics) of one setup, methods in METHODS order, F_orig before F_denser."""
+        return [
+            (m, f, self.metrics[(cameras, m, f)])
+            for m in METHODS
+            for f in FILTERS
+            if (cameras, m, f) in self.metrics
+        ]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready content (NaN metrics become None, so the file is strict JSON)."""
+        results = []
+        for (cameras, method, filter_name), m in self.metrics.items():
+            values = {
+                k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in m.to_dict().items()
+            }
+            results.append(
+                {
+                    "cameras": cameras,
+                    "method": method,
+                    "filter": filter_name,
+                    "label": method_label(method, cameras),
+                    "modality": modality_label(cameras, filter_name),
+                    "metrics": values,
+                }
+            )
+        filters = {f: pixel_filter(f, self.dataset) for f in FILTERS}
+        return {
+            "sequence": self.sequence,
+            "dataset": self.dataset,
+            "length_unit": self.length_unit,
+            "metric_units": "SI: metres, percent 0..100, SILog and log RMSE unscaled (not x100)",
+            "dsi": {
+                "num_planes": self.planes.num_planes,
+                "zmin_m": self.planes.zmin_m,
+                "zmax_m": self.planes.zmax_m,
+                "spacing": self.planes.spacing,
+                "voting": self.config.voting,
+                "fusion": self.config.fusion,
+            },
+            "pixel_filters": {
+                f"F_{k}": {"block_size": v.block_size, "c": v.c, "max_confidence": self.config.max_confidence}
+                for k, v in filters.items()
+            },
+            "argmax_median_size": self.config.median_size,
+            "bad_pix": {"baseline_m": self.bad_pix.baseline_m, "focal_px": self.bad_pix.focal_px},
+            "windows_us": list(self.windows_us),
+            "skipped_no_gt_us": list(self.skipped_us),
+            "weights": self.weights,
+            "timings_s": self.timings_s,
+            "results": results,
+        }
+
+
+def bad_pix_constants(sequence: Sequence) -> StereoConstants:
+    """bad-pix's b and f: the paper's constants for the real benchmark sequences, else the rig's.
+
+    The paper's MVSEC f is the intrinsic fx (not the DSI pinhole's), so the real sequences use the
+    published constants; other (synthetic, custom) sequences use the rig baseline and the DSI fx, as
+    ``slam-dsi`` does (a monocular rig gets a nominal 1 mm baseline).
+    """
+    if sequence.name in MVSEC_SEQUENCES:
+        return MVSEC_BAD_PIX
+    if sequence.name in DSEC_DRIVES:
+        return DSEC_BAD_PIX
+    fx = float(sequence.rig.dsi_camera.fx)
+    return StereoConstants(max(sequence.rig.baseline_m, 1e-3), fx, sequence.name)
+
+
+def check_weights(weights: ComparisonWeights, planes: DepthPlanes, setups: SequenceOf[str]) -> None:
+    """Refuse weights that cannot run on these DSIs, before any DSI is built.
+
+    Raises:
+        ConfigError: a single-pixel group with 9-output nets (or the reverse), members that disagree,
+            a checkpoint without a depth range.
+        InputError: a checkpoint trained for another D, depth range or plane spacing.
+    """
+    for cameras in setups:
+        for kind in ("single", "multi"):
+            members = weights.members(cameras, kind)
+            own_mono = cameras == "monocular" and getattr(weights, f"{kind}_monocular") is not None
+            flag = f"{kind}-pixel weights (--weights-{kind}{'-mono' if own_mono else ''})"
+            for ckpt in members:
+                meta = ckpt.metadata
+                if meta.outputs != _EXPECTED_OUTPUTS[kind]:
+                    raise ConfigError(
+                        f"{flag}: {ckpt.source} has {meta.outputs} output(s), {kind}-pixel networks have "
+                        f"{_EXPECTED_OUTPUTS[kind]}"
+                    )
+                if meta.zmin_m is None:
+                    raise ConfigError(
+                        f"{flag}: {ckpt.source} has no depth range, so its output cannot be mapped to "
+                        "metres; write a sidecar .json with zmin_m / zmax_m next to it"
+                    )
+                try:
+                    meta.check_planes(planes)
+                except InputError as exc:
+                    raise InputError(f"{flag}: {ckpt.source}: {exc}") from None
+            first = members[0].metadata if members else None
+            for ckpt in members[1:]:
+                md = ckpt.metadata
+                if (md.radius, md.zmin_m, md.zmax_m) != (first.radius, first.zmin_m, first.zmax_m):
+                    raise ConfigError(
+                        f"{flag}: ensemble members disagree: {members[0].source} (radius {first.radius}, "
+                        f"{first.zmin_m:g}-{first.zmax_m:g} m) vs {ckpt.source} (radius {md.radius}, "
+                        f"{md.zmin_m:g}-{md.zmax_m:g} m)"
+                    )
+
+
+def _net_on(net: torch.nn.Module, device: torch.device) -> torch.nn.Module:
+    """The net in eval mode on ``device``; a copy when that needs changes (the caller's is left alone)."""
+    p = next(net.parameters())
+    return net if p.device == device and not net.training else copy.deepcopy(net).to(device).eval()
+
+
+def _raw_outputs(
+    votes: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    radius: int,
+    nets: SequenceOf[torch.nn.Module],
+    batch_size: int,
+    device: torch.device,
+) -> list[np.ndarray]:
+    """RAW (unclipped) outputs (N, outputs) of each net, Sub-DSIs extracted once per chunk for all nets.
+
+    Raw outputs let one forward pass per member serve both the member row and the ensemble row
+    (the ensemble averages raw outputs before clipping, as the reference's AveragedNetwork).
+    """
+    outs = [np.empty((rows.size, net.outputs), np.float32) for net in nets]
+    with torch.inference_mode():
+        for start in range(0, rows.size, batch_size):
+            stop = start + batch_size
+            x = torch.from_numpy(extract_sub_dsis(votes, rows[start:stop], cols[start:stop], radius)).to(
+                device
+            )
+            for net, out in zip(nets, outs, strict=True):
+                out[start:stop] = net(x).cpu().numpy()
+    return outs
+
+
+def _ensemble_mean(raw: SequenceOf[np.ndarray]) -> np.ndarray:
+    # the same float32 operation order as mapping.derdnet.ensemble_forward: ((r0 + r1) + ...) / n
+    total = raw[0]
+    for r in raw[1:]:
+        total = total + r
+    return total / np.float32(len(raw))
+
+
+def _derdnet_maps(
+    dsi: Dsi,
+    mask: np.ndarray,
+    groups: dict[str, tuple[DerdNetCheckpoint, ...]],
+    config: ComparisonConfig,
+    device_nets: dict[int, torch.nn.Module],
+) -> dict[str, np.ndarray]:
+    """DERD-Net depth maps (H, W) float32 [m] of one DSI and selection, per DERD-Net method id.
+
+    ``device_nets`` caches each network on the device (by ``id`` of the checkpoint's net) across calls.
+    """
+    device = resolve_device(config.device)
+    shape = mask.shape
+    maps: dict[str, np.ndarray] = {}
+    # group the networks by Sub-DSI radius so each radius's Sub-DSIs are extracted once
+    by_radius: dict[int, list[tuple[str, int, DerdNetCheckpoint]]] = {}
+    for kind, members in groups.items():
+        for i, ckpt in enumerate(members):
+            by_radius.setdefault(ckpt.metadata.radius, []).append((kind, i, ckpt))
+    raw: dict[str, list[np.ndarray]] = {kind: [None] * len(m) for kind, m in groups.items()}
+    centres: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for radius, items in by_radius.items():
+        rows, cols = selected_pixels(mask, radius)
+        for _, _, ckpt in items:
+            if id(ckpt.net) not in device_nets:
+                device_nets[id(ckpt.net)] = _net_on(ckpt.net, device)
+        nets = [device_nets[id(ckpt.net)] for _, _, ckpt in items]
+        outs = _raw_outputs(dsi.votes, rows, cols, radius, nets, config.batch_size, device)
+        for (kind, i, _), out in zip(items, outs, strict=True):
+            raw[kind][i] = out
+            centres[kind] = (rows, cols)
+    for method, (kind, ensemble) in _DERD_METHODS.items():
+        members = groups.get(kind, ())
+        if not members or (ensemble and len(members) < 2):
+            continue
+        meta = members[0].metadata
+        y = _ensemble_mean(raw[kind]) if ensemble else raw[kind][0]
+        z = normalised_to_depth(y, meta.zmin_m, meta.zmax_m)  # clips to [0, 1] first
+        rows, cols = centres[kind]
+        if kind == "multi":
+            depth = merge_neighbourhoods(rows, cols, z, shape)
+        else:
+            depth = np.full(shape, np.nan)
+            depth[rows, cols] = z[:, 0]
+        maps[method] = depth.astype(np.float32)
+    return maps
+
+
+def _window_times(
+    builder: WindowDsiBuilder, time_range_us: tuple[int, int] | None, max_windows: int | None
+) -> np.ndarray:
+    seq = builder.sequence
+    if max_windows is not None and (not isinstance(max_windows, int) or max_windows < 1):
+        raise ConfigError(f"max_windows must be a positive integer or None, got {max_windows!r}")
+    if time_range_us is None:
+        times = builder.reference_times()
+    else:
+        t0, t1 = (int(t) for t in time_range_us)
+        if t1 <= t0:
+            raise ConfigError(f"the time range must have T0 < T1, got {t0 / 1e6:.6f} s, {t1 / 1e6:.6f} s")
+        times = builder.reference_times(t0, t1)
+    if len(times) == 0:
+        s0, s1 = seq.time_range_us
+        where = "" if time_range_us is None else f" between {t0 / 1e6:.6f} s and {t1 / 1e6:.6f} s"
+        raise InputError(
+            f"{seq.name}: no full {seq.dsi_windows.duration_us / 1e6:g} s DSI window{where} (events and "
+            f"poses cover {s0 / 1e6:.6f}-{s1 / 1e6:.6f} s on the sequence clock)"
+        )
+    return times if max_windows is None else times[:max_windows]
+
+
+def run_depth_comparison(
+    sequence: Sequence,
+    weights: ComparisonWeights,
+    *,
+    config: ComparisonConfig | None = None,
+    time_range_us: tuple[int, int] | None = None,
+    max_windows: int | None = None,
+    camera_setups: SequenceOf[str] | None = None,
+    keep_maps: int = 0,
+    bad_pix: StereoConstants | None = None,
+    progress: bool = False,
+) -> DepthComparison:
+    """Evaluate the paper's methods on the protocol windows of a sequence.
+
+    Args:
+        sequence: a sequence with ground-truth depth.
+        weights: the DERD-Net ensembles (groups left empty give no rows; argmax rows always appear).
+        config: DSI, selection and inference settings.
+        time_range_us: only windows inside [T0, T1] [µs, sequence clock]; None = all.
+        max_windows: at most this many windows (the first ones).
+        camera_setups: subset of ``("stereo", "monocular")``; None = all the rig supports.
+        keep_maps: number of windows, evenly spread over the selected ones, whose maps are kept (for
+            figures; a chosen window without GT keeps nothing).
+        bad_pix: override of :func:`bad_pix_constants`.
+        progress: show a progress bar over windows.
+
+    Returns:
+        the pooled metrics of every (setup, method, filter) and the kept maps.
+
+    Raises:
+        InputError: no ground truth, no window, checkpoints trained for other DSIs, GT of another size.
+        ConfigError: invalid settings or weights.
+    """
+    config = config or ComparisonConfig()
+    setups = tuple(camera_setups) if camera_setups is not None else CAMERA_SETUPS
+    if not sequence.rig.is_stereo:
+        setups = tuple(s for s in setups if s != "stereo")
+    unknown = sorted(set(setups) - set(CAMERA_SETUPS))
+    if unknown or not setups:
+        raise ConfigError(f"camera setups must be a non-empty subset of {CAMERA_SETUPS}, got {setups!r}")
+    if sequence.depth_gt is None or len(sequence.depth_gt) == 0:
+        raise InputError(f"{sequence.name} has no ground-truth depth; the comparison needs it")
+    resolve_device(config.device)
+    builder = WindowDsiBuilder(
+        sequence,
+        DsiConfig(
+            num_planes=config.num_planes,
+            voting=config.voting,
+            fusion=config.fusion,
+            cameras="stereo" if "stereo" in setups else "left",
+        ),
+    )
+    check_weights(weights, builder.planes, setups)
+    times = _window_times(builder, time_range_us, max_windows)
+    constants = bad_pix or bad_pix_constants(sequence)
+    max_dt = config.gt_max_dt_us if config.gt_max_dt_us is not None else sequence.dsi_windows.step_us // 2
+    argmax_configs = {
+        f: ArgmaxDepthConfig(pixel_filter(f, sequence.dataset), config.max_confidence, config.median_size)
+        for f in FILTERS
+    }
+    if not isinstance(keep_maps, int) or keep_maps < 0:
+        raise ConfigError(f"keep_maps must be a non-negative integer, got {keep_maps!r}")
+    keep = {int(i) for i in np.linspace(0, len(times) - 1, min(keep_maps, len(times))).round()}
+
+    estimates: dict[tuple[str, str, str], list[np.ndarray]] = {}
+    truths: dict[tuple[str, str, str], list[np.ndarray]] = {}
+    points: dict[tuple[str, str, str], int] = {}
+    evaluated, skipped, kept = [], [], []
+    timings = {"dsi": 0.0, "argmax": 0.0, "derdnet": 0.0}
+    device_nets: dict[int, torch.nn.Module] = {}
+    with thread_limit(config.num_threads):
+        bar = tqdm(times, desc=f"depth comparison {sequence.name}", unit="window", disable=not progress)
+        for index, t_ref in enumerate(bar):
+            found = sequence.depth_gt.nearest(int(t_ref), max_dt)
+            if found is None:
+                skipped.append(int(t_ref))
+                continue
+            gt = np.asarray(found[1], np.float32)
+            t0 = time.perf_counter()
+            window = builder.build(int(t_ref))
+            timings["dsi"] += time.perf_counter() - t0
+            if gt.shape != window.grid.camera.shape_hw:
+                raise InputError(
+                    f"{sequence.name}: ground truth at {found[0] / 1e6:.6f} s is {gt.shape}, the DSI images "
+                    f"are (H, W) = {window.grid.camera.shape_hw}"
+                )
+            dsis = {"stereo": window.fused, "monocular": window.per_camera["left"]}
+            maps = WindowMaps(int(t_ref), gt, {}, {}, {})
+            for cameras in setups:
+                dsi = dsis[cameras]
+                groups = {k: weights.members(cameras, k) for k in ("single", "multi")}
+                for f in FILTERS:
+                    t0 = time.perf_counter()
+                    argmax = argmax_depth(dsi, argmax_configs[f])
+                    depth = {"argmax": argmax.depth_m, "argmax_mf": morphological_filter(argmax).depth_m}
+                    mask = selection_mask(
+                        dsi.votes, argmax_configs[f].pixel_filter, max_confidence=config.max_confidence
+                    )
+                    t1 = time.perf_counter()
+                    depth.update(_derdnet_maps(dsi, mask, groups, config, device_nets))
+                    timings["argmax"] += t1 - t0
+                    timings["derdnet"] += time.perf_counter() - t1
+                    maps.confidence[cameras] = argmax.confidence
+                    maps.selection[(cameras, f)] = mask
+                    for method in METHODS:
+                        if method not in depth:
+                            continue
+                        key = (cameras, method, f)
+                        has = np.isfinite(depth[method])
+                        estimates.setdefault(key, []).append(depth[method][has])
+                        truths.setdefault(key, []).append(gt[has])
+                        points[key] = points.get(key, 0) + int(np.count_nonzero(has))
+                        maps.depth_m[key] = depth[method]
+            if index in keep:
+                kept.append(maps)
+            evaluated.append(int(t_ref))
+    if not evaluated:
+        raise InputError(
+            f"{sequence.name}: none of the {len(times)} window(s) has ground truth within "
+            f"{max_dt / 1e6:g} s of its reference time"
+        )
+    order = [(c, m, f) for c in setups for m in METHODS for f in FILTERS]
+    metrics = {
+        key: compute_depth_metrics(
+            np.concatenate(estimates[key]), np.concatenate(truths[key]), constants, points[key]
+        )
+        for key in order
+        if key in estimates
+    }
+    return DepthComparison(
+        sequence=sequence.name,
+        dataset=sequence.dataset,
+        planes=builder.planes,
+        config=config,
+        bad_pix=constants,
+        windows_us=tuple(evaluated),
+        skipped_us=tuple(skipped),
+        metrics=metrics,
+        weights=weights.sources(),
+        maps=tuple(kept),
+        timings_s=timings,
+    )
+
+
+# The paper's column headers (Tables 2, 8, 9) and how a DepthMetrics field is printed under them.
+_COLUMNS: tuple[tuple[str, str, float | None], ...] = (
+    ("Mean Err [{unit}]", "mae_m", None),
+    ("Median Err [{unit}]", "median_ae_m", None),
+    ("bad-pix [%]", "bad_pix_pct", 1.0),
+    ("SILog Err [×100]", "silog", 100.0),
+    ("AErrR [%]", "aerr_rel_pct", 1.0),
+    ("log RMSE [×100]", "log_rmse", 100.0),
+    ("δ < 1.25 [%]", "delta1_pct", 1.0),
+    ("δ < 1.25² [%]", "delta2_pct", 1.0),
+    ("δ < 1.25³ [%]", "delta3_pct", 1.0),
+)
+_LENGTH_SCALE = {"cm": 100.0, "m": 1.0}
+
+
+def comparison_table(result: DepthComparison, cameras: str) -> str:
+    """One setup's table in the paper's layout: Algorithm | Modality | ten metrics, paper units.
+
+    Mean / median error in cm (MVSEC-like) or m (DSEC-like), bad-pix, AErrR and deltas in %, SILog
+    and log RMSE x100, #Points in million; "–" where a metric is undefined (no pixel with GT).
+    """
+    unit = result.length_unit
+    headers = ["Algorithm", "Modality", *(h.format(unit=unit) for h, _, _ in _COLUMNS), "#Points [million]"]
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join([":---", ":---", *["---:"] * 10]) + "|"]
+    for method, f, m in result.rows(cameras):
+        cells = [method_label(method, cameras), modality_label(cameras, f)]
+        for _, name, scale in _COLUMNS:
+            value = getattr(m, name) * (_LENGTH_SCALE[unit] if scale is None else scale)
+            cells.append("–" if math.isnan(value) else f"{value:.2f}")
+        cells.append(f"{m.n_points / 1e6:.4f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

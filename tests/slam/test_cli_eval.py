@@ -1,0 +1,159 @@
+"""``slam-eval depth`` end to end on the small synthetic street with tiny random checkpoints."""
+
+import json
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+
+from mapping.derdnet import DerdNet, DerdNetMetadata, save_checkpoint
+from slam.cli.eval import FIGURE_COLUMNS, main
+from slam.depth_comparison import CAMERA_SETUPS, FILTERS, METHODS
+
+PAPER_HEADERS = (
+    "Algorithm",
+    "Modality",
+    "Mean Err [m]",
+    "Median Err [m]",
+    "bad-pix [%]",
+    "SILog Err [×100]",
+    "AErrR [%]",
+    "log RMSE [×100]",
+    "δ < 1.25 [%]",
+    "δ < 1.25² [%]",
+    "δ < 1.25³ [%]",
+    "#Points [million]",
+)
+TEN_METRICS = (
+    "mae_m",
+    "median_ae_m",
+    "bad_pix_pct",
+    "silog",
+    "aerr_rel_pct",
+    "log_rmse",
+    "delta1_pct",
+    "delta2_pct",
+    "delta3_pct",
+    "n_points",
+)
+
+
+# D = 20 keeps the tiny networks' Conv3d (the CPU cost) small
+D = "20"
+
+
+def _save(path: Path, outputs: int, seed: int, **meta) -> str:
+    torch.manual_seed(seed)
+    values = {"num_planes": int(D), "zmin_m": 4.0, "zmax_m": 50.0, "spacing": "inverse"} | meta
+    save_checkpoint(path, DerdNet(3, outputs, channels=2, hidden=8), DerdNetMetadata(3, outputs, **values))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    torch.set_num_threads(1)
+    d = tmp_path_factory.mktemp("cli_weights")
+    return {
+        "single": [_save(d / "s_even.pth", 1, 0), _save(d / "s_odd.pth", 1, 1)],
+        "multi": [_save(d / "m_even.pth", 9, 2), _save(d / "m_odd.pth", 9, 3)],
+        "mvsec_range": [_save(d / "r_even.pth", 1, 0, zmin_m=1.0, zmax_m=6.5)] * 2,
+    }
+
+
+def _args(root, out, weights, *extra):
+    return [
+        "depth",
+        "--sequence",
+        str(root),
+        "--weights-single",
+        *weights["single"],
+        "--weights-multi",
+        *weights["multi"],
+        "--threads",
+        "1",
+        "--num-planes",
+        D,
+        "--out",
+        str(out),
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="module")
+def run_dir(small_street_root, weights, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "depth"
+    assert main(_args(small_street_root, out, weights, "--max-windows", "2", "--figure-rows", "2")) == 0
+    return out
+
+
+def test_json_has_every_combination(run_dir):
+    report = json.loads((run_dir / "report.json").read_text())
+    assert report["length_unit"] == "m" and report["dataset"] == "dsec"
+    assert len(report["windows_us"]) == 2
+    found = {(r["cameras"], r["method"], r["filter"]): r["metrics"] for r in report["results"]}
+    assert set(found) == {(c, m, f) for c in CAMERA_SETUPS for m in METHODS for f in FILTERS}
+    for key, metrics in found.items():
+        assert all(metrics[name] is not None for name in TEN_METRICS), key
+    assert report["weights"]["single"] == [str(Path(p)) for p in report["weights"]["single"]]
+
+
+def test_markdown_has_the_papers_tables(run_dir):
+    text = (run_dir / "report.md").read_text()
+    for header in PAPER_HEADERS:
+        assert header in text, header
+    assert "## Stereo" in text and "## Monocular" in text
+    for row in ("| MC-EMVS | stereo + F_orig |", "| EMVS + MF | monocular + F_denser |", "| DERD-Net |"):
+        assert row in text, row
+    assert text.count("| DERD-Net multi-pixel without EL |") == 4  # 2 setups x 2 filters
+
+
+def test_figure_is_a_grid_of_windows_by_columns(run_dir):
+    image = cv2.imread(str(run_dir / "fig_comparison.png"))
+    # 2 windows x 5 columns of the 192x144 DSI images
+    assert image.shape == (2 * 144, len(FIGURE_COLUMNS) * 192, 3)
+    assert image.std() > 0
+
+
+def _fails_cleanly(capsys, argv, out: Path, *words) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    for word in words:
+        assert word in err, (word, err)
+    assert not out.exists()
+    assert not list(out.parent.glob(f".{out.name}.partial-*"))
+    return err
+
+
+def test_missing_weights_name_the_flags(small_street_root, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["depth", "--sequence", str(small_street_root), "--out", str(out)]
+    _fails_cleanly(capsys, argv, out, "--weights-single EVEN ODD", "--weights-multi EVEN ODD")
+
+
+def test_missing_weight_file(small_street_root, weights, tmp_path, capsys):
+    out = tmp_path / "out"
+    bad = dict(weights, single=[weights["single"][0], str(tmp_path / "nope.pth")])
+    _fails_cleanly(capsys, _args(small_street_root, out, bad), out, "nope.pth", "does not exist")
+
+
+def test_weights_for_another_d(small_street_root, weights, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = _args(small_street_root, out, weights)
+    argv[argv.index("--num-planes") + 1] = "50"
+    _fails_cleanly(capsys, argv, out, "D = 20 planes", "the DSI has D = 50", "--weights-single")
+
+
+def test_weights_for_another_depth_range(small_street_root, weights, tmp_path, capsys):
+    out = tmp_path / "out"
+    bad = dict(weights, single=weights["mvsec_range"])
+    _fails_cleanly(capsys, _args(small_street_root, out, bad), out, "1-6.5 m", "4-50 m", "--weights-single")
+
+
+def test_existing_output_folder_is_refused(small_street_root, weights, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    assert main(_args(small_street_root, out, weights)) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
