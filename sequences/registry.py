@@ -33,14 +33,15 @@ _ROOM = {"scene": "room", "camera_preset": "mvsec_indoor_flying", "protocol": "m
 SYNTHETIC: dict[str, SyntheticSequenceSpec] = {
     # The embedded default: a DSEC-like drive with the zurich_city_04 stereo calibration.
     "synthetic_street": SyntheticSequenceSpec(**_STREET, duration_s=10.0, seed=0),
-    # Training data: other seeds give other street layouts and drives.
+    # Training data: other seeds give other street layouts and drives. 4 s each: three drives give
+    # about 120 DSIs (~120k Sub-DSIs at 1000 per DSI), the size of the paper's training sets.
     **{
-        f"synthetic_street_train{i}": SyntheticSequenceSpec(**_STREET, duration_s=10.0, seed=100 + i)
+        f"synthetic_street_train{i}": SyntheticSequenceSpec(**_STREET, duration_s=4.0, seed=100 + i)
         for i in (1, 2, 3)
     },
     "synthetic_room": SyntheticSequenceSpec(**_ROOM, duration_s=10.0, seed=0),
     **{
-        f"synthetic_room_train{i}": SyntheticSequenceSpec(**_ROOM, duration_s=10.0, seed=100 + i)
+        f"synthetic_room_train{i}": SyntheticSequenceSpec(**_ROOM, duration_s=4.0, seed=100 + i)
         for i in (1, 2)
     },
     # Tiny versions for tests and quick looks (quarter / half resolution, under a second).

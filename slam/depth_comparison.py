@@ -53,6 +53,7 @@ from mapping.derdnet import (
     thread_limit,
 )
 from mapping.derdnet.inference import DEFAULT_BATCH_SIZE
+from mapping.derdnet.shipped import shipped_checkpoint_paths
 from sequences.registry import DSEC_DRIVES, MVSEC_SEQUENCES
 from sequences.sequence import Sequence
 from slam.window_dsi import DsiConfig, WindowDsiBuilder
@@ -152,16 +153,22 @@ class ComparisonWeights:
 
 
 def default_weights() -> ComparisonWeights:
-    """The weights shipped with the toolkit. None are installed yet, so this always raises.
+    """The weights shipped with the toolkit (trained on the synthetic street drives, D = 100, 4-50 m).
 
     Raises:
-        ConfigError: naming the flags that pass weights explicitly.
+        ConfigError: when they are not installed, naming the flags that pass weights explicitly.
     """
-    raise ConfigError(
-        "no shipped DERD-Net weights are installed yet; pass --weights-single EVEN ODD and/or "
-        "--weights-multi EVEN ODD (any compatible checkpoints, e.g. the official DERD-Net ones), "
-        "optionally --weights-single-mono EVEN ODD for monocular DSIs"
-    )
+    try:
+        return ComparisonWeights.load(
+            single=shipped_checkpoint_paths("stereo"),
+            multi=shipped_checkpoint_paths("multipixel"),
+            single_monocular=shipped_checkpoint_paths("monocular"),
+        )
+    except ConfigError as exc:
+        raise ConfigError(
+            f"{exc}. Pass --weights-single EVEN ODD and/or --weights-multi EVEN ODD (any compatible "
+            "checkpoints, e.g. the official DERD-Net ones), optionally --weights-single-mono EVEN ODD"
+        ) from None
 
 
 @dataclass(frozen=True)

@@ -199,7 +199,10 @@ def test_checkpoint_without_depth_range_is_refused(street, tmp_path):
         run_depth_comparison(street, ComparisonWeights.load(single=[tmp_path / "bare.pth"]), config=CONFIG)
 
 
-def test_default_weights_names_the_flags():
+def test_default_weights_without_shipped_ones_name_the_flags(tmp_path, monkeypatch):
+    import mapping.derdnet.shipped as shipped
+
+    monkeypatch.setattr(shipped, "weights_folder", lambda: tmp_path)
     with pytest.raises(ConfigError, match="--weights-single EVEN ODD"):
         default_weights()
 

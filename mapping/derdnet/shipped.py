@@ -1,0 +1,79 @@
+"""DERD-Net weights shipped inside the package (state dicts only, with their metadata sidecars).
+
+They were trained on the toolkit's synthetic training drives (``synthetic_street_train1..3``: DSEC-like
+streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 m) with::
+
+    slam-train --config configs/training/synthetic_street.yaml --out runs/derdnet/stereo
+    slam-train --config configs/training/synthetic_street.yaml --monocular --out runs/derdnet/monocular
+    slam-train --config configs/training/synthetic_street.yaml --multipixel --out runs/derdnet/multipixel
+
+followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
+copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+from core.errors import ConfigError
+from mapping.derdnet.checkpoints import load_checkpoint, save_checkpoint, sidecar_path
+
+WeightKind = Literal["stereo", "monocular", "multipixel"]
+KINDS: tuple[WeightKind, ...] = ("stereo", "monocular", "multipixel")
+MEMBERS = ("even", "odd")
+
+
+def weights_folder() -> Path:
+    return Path(str(resources.files("mapping.derdnet") / "weights"))
+
+
+def shipped_checkpoint_paths(kind: WeightKind) -> list[Path]:
+    """The even and odd members of ``kind``; raises ConfigError when they are not installed."""
+    if kind not in KINDS:
+        raise ConfigError(f"shipped weights are {', '.join(KINDS)}, not {kind!r}")
+    paths = [weights_folder() / f"{kind}_{member}.pth" for member in MEMBERS]
+    missing = [p.name for p in paths if not p.is_file()]
+    if missing:
+        raise ConfigError(
+            f"the shipped DERD-Net {kind} weights ({', '.join(missing)}) are not installed in "
+            f"{weights_folder()}; pass checkpoints explicitly (e.g. --weights) or reinstall the package"
+        )
+    return paths
+
+
+def install_from_runs(runs_root: Path, destination: Path | None = None) -> list[Path]:
+    """Copy trained ensembles ``runs_root/<kind>/{even,odd}_model.pth`` as state-dict-only weights."""
+    destination = destination or weights_folder()
+    written = []
+    for kind in KINDS:
+        for member in MEMBERS:
+            source = runs_root / kind / f"{member}_model.pth"
+            if not source.is_file():
+                raise ConfigError(f"{source} not found: train the {kind} ensemble first (see this module)")
+            checkpoint = load_checkpoint(source)
+            target = destination / f"{kind}_{member}.pth"
+            save_checkpoint(target, checkpoint.net, checkpoint.metadata)  # no optimizer state
+            written.append(target)
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="install trained ensembles as the shipped weights")
+    parser.add_argument("runs_root", type=Path, help="folder holding stereo/, monocular/, multipixel/")
+    args = parser.parse_args(argv)
+    for path in install_from_runs(args.runs_root):
+        meta = json.loads(sidecar_path(path).read_text())
+        size_kib = path.stat().st_size / 1024
+        print(f"{path} ({size_kib:.0f} KiB, D={meta.get('num_planes')}, outputs={meta.get('outputs')})")
+    return 0
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    raise SystemExit(main())
