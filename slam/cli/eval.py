@@ -6,7 +6,11 @@ slam-eval depth --sequence NAME --weights-single EVEN ODD --weights-multi EVEN O
 (MC-)EMVS argmax, argmax + MF and DERD-Net single- / multi-pixel with and without the ensemble, on
 the F_orig and F_denser pixel sets, stereo and monocular. It writes ``report.md`` (one table per
 camera setup in the paper's layout and units), ``report.json`` (SI units) and ``fig_comparison.png``
-(a grid like the paper's Fig. 3). Later subcommands (``run``, ``traj``) share this entry point.
+(a grid like the paper's Fig. 3).
+
+slam-eval traj EST GT [--alignment se3|sim3|none] [--window start_end_time.yaml] [--out DIR]
+
+``traj`` computes ATE / ARE of a TUM trajectory against ground truth (:mod:`slam.cli.eval_traj`).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import numpy as np
 from core.errors import ConfigError
 from mapping.pixel_selection import confidence_to_u8
 from sequences.registry import open_sequence
+from slam.cli import eval_traj
 from slam.cli.common import default_run_dir, fresh_output_dir, require_new_output_dir, run_cli
 from slam.cli.dsi import colorize_inverse_depth
 from slam.depth_comparison import (
@@ -78,6 +83,7 @@ def _parser() -> argparse.ArgumentParser:
     depth.add_argument("--threads", type=int, default=None, help="torch / numba threads (default: all)")
     depth.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     depth.add_argument("--batch-size", type=int, default=2048, help="Sub-DSIs per forward pass")
+    eval_traj.add_parser(sub)
     return parser
 
 
@@ -247,6 +253,8 @@ def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "depth":
         return run_depth(args)
+    if args.command == "traj":
+        return eval_traj.run_traj(args)
     raise ConfigError(f"unknown command {args.command!r}")  # argparse refuses it first
 
 

@@ -157,3 +157,33 @@ def test_existing_output_folder_is_refused(small_street_root, weights, tmp_path,
     assert main(_args(small_street_root, out, weights)) == 2
     assert "already exists" in capsys.readouterr().err
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
+
+
+ES_PTAM = Path(__file__).resolve().parents[2].parent / "shared" / "reference" / "dsec" / "es-ptam"
+
+
+def test_traj_reproduces_es_ptam_and_writes_plots(tmp_path, capsys):
+    if not ES_PTAM.is_dir():
+        pytest.skip(f"ES-PTAM reference results not found at {ES_PTAM}")
+    out = tmp_path / "traj"
+    args = [
+        "traj",
+        str(ES_PTAM / "zurich_city_04_a" / "stamped_traj_estimate.txt"),
+        str(ES_PTAM / "zurich_city_04_stamped_groundtruth_left_event_camera.txt"),
+        "--window",
+        str(ES_PTAM / "zurich_city_04_a" / "start_end_time.yaml"),
+        "--out",
+        str(out),
+    ]
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["ate_rmse_m"] == pytest.approx(1.3162, abs=1e-4)
+    assert result["are_rmse_deg"] == pytest.approx(3.1696, abs=1e-3)
+    assert result["alignment"] == "se3" and result["num_pairs"] == 328
+    for name in ("trajectory_errors.json", "trajectory_top_view.png", "trajectory_errors.png"):
+        assert (out / name).is_file()
+
+
+def test_traj_on_a_missing_file_is_a_clear_error(tmp_path, capsys):
+    assert main(["traj", str(tmp_path / "nope.txt"), str(tmp_path / "gt.txt")]) == 2
+    assert "nope.txt" in capsys.readouterr().err
