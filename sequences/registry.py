@@ -128,9 +128,17 @@ def _synthetic_spec(name: str) -> SyntheticSequenceSpec:
 
 def ensure_synthetic(name: str, *, progress: bool = True) -> Path:
     """The cached folder of ``name``, generated first if it is not there yet."""
-    path = synthetic_path(name)
+    return ensure_synthetic_spec(_synthetic_spec(name), name, progress=progress)
+
+
+def ensure_synthetic_spec(spec: SyntheticSequenceSpec, name: str, *, progress: bool = True) -> Path:
+    """The cached folder ``<cache>/synthetic/<name>-<key>`` of any spec, generated first if missing.
+
+    For variants of a registered spec (another trajectory, duration, ...): the key tells them apart.
+    """
+    path = cache_root() / "synthetic" / f"{name}-{spec_key(spec)}"
     if not path.is_dir():
-        generate_synthetic_sequence(_synthetic_spec(name), path, name=name, progress=progress)
+        generate_synthetic_sequence(spec, path, name=name, progress=progress)
     return path
 
 

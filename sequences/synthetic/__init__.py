@@ -1,8 +1,9 @@
 """Synthetic event-camera sequences: analytic textured scenes, a numba ray caster and an ESIM simulator.
 
 * :mod:`sequences.synthetic.scene`: primitives (rectangles, boxes, cylinders) with procedural log
-  intensity textures, stored as flat arrays; ``street_scene`` (DSEC-like) and ``room_scene``
-  (MVSEC indoor_flying-like) generators and matching camera paths.
+  intensity textures, stored as flat arrays; ``street_scene`` (DSEC-like), ``street_scene_along``
+  (the same street laid along any ground track) and ``room_scene`` (MVSEC indoor_flying-like)
+  generators and matching camera paths.
 * :mod:`sequences.synthetic.render`: ``render`` (log intensity and depth of raw sensor pixels),
   ``pixel_rays``, ``render_depth_pinhole``.
 * :mod:`sequences.synthetic.esim`: ``simulate_events`` / ``simulate`` (adaptive-rendering ESIM),
@@ -33,7 +34,9 @@ from sequences.synthetic.scene import (
     camera_pose_looking,
     room_scene,
     room_trajectory,
+    simplify_path,
     street_scene,
+    street_scene_along,
     street_trajectory,
 )
 
@@ -58,9 +61,11 @@ __all__ = [
     "render_depth_pinhole",
     "room_scene",
     "room_trajectory",
+    "simplify_path",
     "simulate",
     "simulate_events",
     "simulate_stereo",
     "street_scene",
+    "street_scene_along",
     "street_trajectory",
 ]

@@ -18,12 +18,18 @@ texture does not flicker. A directional light adds a per-face shading term (flat
 
 World frame of the generators: **z up**, the ground at ``z = 0``. ``street_scene`` runs along +x
 (the road centre is the line y = 0, +y is the left side of a car driving along +x);
-``room_scene`` is centred on the origin. Cameras follow OpenCV axes (x right, y down, z forward);
+``street_scene_along`` lays the same street along a ground track: the track is cut into straight
+pieces, each built like ``street_scene`` in its own local frame (:attr:`SceneBuilder.frame`, pitched
+with the piece's slope) and trimmed where it meets its neighbours; ``room_scene`` is centred on the
+origin. Cameras follow OpenCV axes (x right, y down, z forward);
 :func:`camera_pose_looking` builds ``T_world_cam`` from a position and a viewing direction.
 """
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -37,6 +43,8 @@ KIND_RECT = 0
 KIND_BOX = 1
 KIND_CYL = 2
 KIND_NAMES = ("rect", "box", "cylinder")
+# keep(kind, centre (3,), R_world_prim (3, 3), half (3,)) -> bool, on world geometry
+KeepFilter = Callable[[int, np.ndarray, np.ndarray, np.ndarray], bool]
 
 PATTERN_NONE = 0
 PATTERN_WINDOWS = 1
@@ -275,9 +283,65 @@ class SceneBuilder:
         self._ambient = float(ambient)
         self._sky = float(sky_log)
         self._rows: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, Texture]] = []
+        self._frame: np.ndarray | None = None
+        self._keep: KeepFilter | None = None
+        self._group_depth = 0
 
     def __len__(self) -> int:
         return len(self._rows)
+
+    @property
+    def frame(self) -> np.ndarray | None:
+        """``T_world_local`` (4, 4) applied to the centres and axes of primitives added from now on.
+
+        None (the default) adds them in world coordinates untouched, bit for bit.
+        """
+        return self._frame
+
+    @frame.setter
+    def frame(self, T_world_local) -> None:
+        if T_world_local is None:
+            self._frame = None
+            return
+        T = np.asarray(T_world_local, dtype=np.float64)
+        R = T[:3, :3] if T.shape == (4, 4) else None
+        if (
+            R is None
+            or not np.all(np.isfinite(T))
+            or np.max(np.abs(R.T @ R - np.eye(3))) > 1e-6
+            or np.linalg.det(R) < 0
+            or np.any(T[3] != (0.0, 0.0, 0.0, 1.0))
+        ):
+            raise InputError("SceneBuilder.frame must be a rigid (4, 4) transform T_world_local or None")
+        self._frame = T.copy()
+
+    @property
+    def keep(self) -> KeepFilter | None:
+        """Filter ``keep(kind, centre, R_world_prim, half) -> bool`` on the world geometry of new primitives.
+
+        A primitive it rejects is not added; inside :meth:`group` one rejected part drops the whole
+        group (a car without its wheels would float). None (the default) keeps everything.
+        """
+        return self._keep
+
+    @keep.setter
+    def keep(self, keep: KeepFilter | None) -> None:
+        if keep is not None and not callable(keep):
+            raise InputError(f"SceneBuilder.keep must be callable or None, got {type(keep).__name__}")
+        self._keep = keep
+
+    @contextmanager
+    def group(self) -> Iterator[SceneBuilder]:
+        """Primitives added in this block are kept or dropped together by :attr:`keep`."""
+        start = len(self._rows)
+        self._group_depth += 1
+        try:
+            yield self
+        finally:
+            self._group_depth -= 1
+        if self._group_depth == 0 and self._keep is not None:
+            if not all(self._keep(k, c, R, h) for k, c, R, h, _ in self._rows[start:]):
+                del self._rows[start:]
 
     def add_rect(
         self, centre, axis_u, axis_v, half_u: float, half_v: float, texture: Texture
@@ -334,6 +398,11 @@ class SceneBuilder:
             raise InputError(f"{KIND_NAMES[kind]} extents must be > 0, got {h.tolist()}")
         if not isinstance(texture, Texture):
             raise InputError(f"texture must be a Texture, got {type(texture).__name__}")
+        if self._frame is not None:
+            c = self._frame[:3, :3] @ c + self._frame[:3, 3]
+            R = self._frame[:3, :3] @ R
+        if self._group_depth == 0 and self._keep is not None and not self._keep(kind, c, R, h):
+            return self
         self._rows.append((kind, c, R, h, texture))
         return self
 
@@ -424,7 +493,9 @@ def _object_texture(rng: np.random.Generator, cell: float, rotate: bool = True) 
     )
 
 
-def _add_car(b: SceneBuilder, rng: np.random.Generator, x: float, y: float, yaw: float) -> None:
+def _add_car(
+    b: SceneBuilder, rng: np.random.Generator, x: float, y: float, yaw: float, z: float = 0.0
+) -> None:
     length, width = rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.9)
     R = rot_z(yaw)
     fwd, left = R[:, 0], R[:, 1]
@@ -437,7 +508,7 @@ def _add_car(b: SceneBuilder, rng: np.random.Generator, x: float, y: float, yaw:
         blob_scale=0.6,
         blob_threshold=0.65,
     )
-    base = np.array([x, y, 0.0])
+    base = np.array([x, y, z])
     b.add_box(base + np.array([0.0, 0.0, 0.65]), (length / 2, width / 2, 0.4), paint, R_world_box=R)
     cabin = Texture(base=-1.0, blocks_amp=0.5, blocks_cell=(0.8, 0.35), blocks_octaves=2, blocks_rotate=True)
     off = rng.uniform(-0.4, 0.1)
@@ -452,6 +523,210 @@ def _add_car(b: SceneBuilder, rng: np.random.Generator, x: float, y: float, yaw:
         for sy in (-1, 1):
             c = base + sx * (length / 2 - 0.8) * fwd + sy * (width / 2 - 0.05) * left + [0, 0, 0.32]
             b.add_cylinder(c, 0.32, 0.1, tyre, axis=left)
+
+
+@dataclass(frozen=True)
+class _StreetStyle:
+    """Cross-section and furniture of a street (see :func:`street_scene` for the meaning)."""
+
+    road_half_width_m: float = 4.5
+    sidewalk_width_m: float = 3.0
+    building_height_m: tuple[float, float] = (8.0, 22.0)
+    car_density: float = 0.6
+    pole_spacing_m: float = 18.0
+    tree_prob: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.road_half_width_m > 0 or not self.sidewalk_width_m > 0:
+            raise ConfigError("street_scene: length_m, road_half_width_m and sidewalk_width_m must be > 0")
+        if not 0 <= self.car_density <= 1 or not 0 <= self.tree_prob <= 1 or not self.pole_spacing_m > 0:
+            raise ConfigError(
+                "street_scene: car_density and tree_prob must lie in [0, 1], pole_spacing_m > 0"
+            )
+        lo, hi = self.building_height_m
+        if not 0 < lo <= hi:
+            raise ConfigError(f"street_scene: building_height_m must be 0 < min <= max, got {(lo, hi)}")
+
+
+def _street_segment(
+    b: SceneBuilder,
+    rng: np.random.Generator,
+    style: _StreetStyle,
+    road_x: tuple[float, float],
+    ground_x: dict[float, tuple[float, float]],
+    object_x: dict[float, tuple[float, float]],
+    *,
+    clip_buildings: bool = False,
+    close_end: bool = True,
+    ground_z: float = 0.0,
+    keep: KeepFilter | None = None,
+) -> None:
+    """Add one straight street to ``b`` in its local frame (:attr:`SceneBuilder.frame`): road along +x
+    at z = ``ground_z`` centred on y = 0, +y the left side.
+
+    Args:
+        road_x: (x0, x1) [m] of the road surface.
+        ground_x: per side (-1.0 right, +1.0 left) the (x0, x1) [m] of sidewalk and kerb.
+        object_x: per side the (x0, x1) [m] over which buildings, cars and poles are laid out.
+        clip_buildings: cut the last building of a side at its x1 (else it overshoots, as in
+            :func:`street_scene`).
+        close_end: a building across the street at the road's x1.
+        keep: :attr:`SceneBuilder.keep` for everything but road, sidewalks and kerbs.
+    """
+    rw = style.road_half_width_m
+    sw = style.sidewalk_width_m
+    ps = style.pole_spacing_m
+    ex, ey, ez = np.eye(3)
+    road = Texture(
+        base=-0.45,
+        blocks_amp=0.2,
+        blocks_cell=(0.9, 0.9),
+        blocks_octaves=3,
+        blocks_ratio=0.4,
+        blocks_rotate=True,
+        blob_amp=-0.3,
+        blob_scale=1.5,
+        blob_threshold=0.62,
+        pattern="road",
+        pattern_params={
+            "dash_length": 3.0,
+            "dash_period": 9.0,
+            "line_width": 0.15,
+            "edge_v": rw - 0.35,
+            "amp": 1.3,
+        },
+    )
+    x0, x1 = road_x
+    b.keep = None
+    b.add_rect(((x0 + x1) / 2, 0.0, ground_z), ex, ey, (x1 - x0) / 2, rw, road)
+    kerb_h = 0.14
+    for side in (-1.0, 1.0):
+        b.keep = None
+        walk = Texture(
+            base=rng.uniform(-0.3, 0.2),
+            blocks_amp=0.2,
+            blocks_cell=(2.0, 2.0),
+            blocks_octaves=3,
+            blob_amp=-0.25,
+            blob_scale=1.0,
+            blob_threshold=0.65,
+            pattern="grid",
+            pattern_params={"period_u": 0.6, "period_v": 0.6, "line_width": 0.03, "amp": -0.35},
+        )
+        ga, gb = ground_x[side]
+        yc = side * (rw + sw / 2)
+        b.add_rect(((ga + gb) / 2, yc, ground_z + kerb_h), ex, ey, (gb - ga) / 2, sw / 2, walk)
+        kerb = Texture(base=0.3, blocks_amp=0.3, blocks_cell=(1.0, 1.0), blocks_octaves=2)
+        b.add_rect(((ga + gb) / 2, side * rw, ground_z + kerb_h / 2), ex, ez, (gb - ga) / 2, kerb_h / 2, kerb)
+        b.keep = keep
+        oa, ob = object_x[side]
+        # buildings
+        x = oa
+        front = rw + sw
+        prev_y = None
+        while x < ob:
+            width = rng.uniform(8.0, 26.0)
+            height = rng.uniform(*style.building_height_m)
+            setback = front + rng.choice([0.0, 0.0, rng.uniform(0.5, 3.0)])
+            if clip_buildings:
+                width = min(width, ob - x)
+                if width < 1.0:
+                    break
+            y_face = side * setback
+            xc = x + width / 2
+            tex = _facade_texture(rng, width, height, origin_u=-width / 2)
+            # u along +x, v up; the facade's normal is irrelevant (two-sided)
+            b.add_rect((xc, y_face, ground_z + height / 2), ex, ez, width / 2, height / 2, tex)
+            if prev_y is not None and abs(prev_y - y_face) > 1e-6:
+                # side wall closing the step between two setbacks
+                ya, yb = sorted((abs(prev_y), abs(y_face)))
+                wall = _object_texture(rng, 2.0, rotate=False)
+                b.add_rect(
+                    (x, side * (ya + yb) / 2, ground_z + height / 2), ey, ez, (yb - ya) / 2, height / 2, wall
+                )
+            # the ground strip between sidewalk and a set-back facade
+            if setback > front + 1e-6:
+                strip = _object_texture(rng, 1.0)
+                b.add_rect(
+                    (xc, side * (front + setback) / 2, ground_z + kerb_h),
+                    ex,
+                    ey,
+                    width / 2,
+                    (setback - front) / 2,
+                    strip,
+                )
+            prev_y = y_face
+            x += width
+        # parked cars along the kerb
+        x = oa + rng.uniform(0.0, 4.0)
+        while x < ob - 5.0:
+            slot = rng.uniform(5.2, 6.5)
+            if rng.random() < style.car_density:
+                yaw = 0.0 if side < 0 else np.pi
+                with b.group():
+                    _add_car(b, rng, x + slot / 2, side * (rw - 1.25), yaw + rng.normal(0.0, 0.03), ground_z)
+            x += slot
+        # poles, lamps, signs, trees, bins
+        x = oa + rng.uniform(0.0, ps)
+        while x < ob:
+            y_pole = side * (rw + 0.6)
+            h = rng.uniform(3.5, 8.0)
+            r = rng.uniform(0.05, 0.14)
+            metal = Texture(
+                base=rng.uniform(-1.0, 0.3), blocks_amp=0.4, blocks_cell=(0.3, h / 3), blocks_octaves=2
+            )
+            with b.group():
+                b.add_cylinder((x, y_pole, ground_z + h / 2), r, h / 2, metal)
+                if rng.random() < 0.5:
+                    b.add_box(
+                        (x, y_pole - side * 0.5, ground_z + h), (0.25, 0.6, 0.1), _object_texture(rng, 0.3)
+                    )
+                else:
+                    sign = Texture(
+                        base=rng.uniform(-0.5, 0.9), blocks_amp=1.2, blocks_cell=(0.3, 0.3), blocks_octaves=1
+                    )
+                    b.add_rect((x - 0.05, y_pole, ground_z + h - 0.5), ey, ez, 0.35, 0.35, sign)
+            if rng.random() < style.tree_prob:
+                xt = x + ps / 2
+                trunk = Texture(base=-0.9, blocks_amp=0.5, blocks_cell=(0.2, 0.5), blocks_octaves=3)
+                ht = rng.uniform(2.5, 3.5)
+                with b.group():
+                    b.add_cylinder((xt, y_pole, ground_z + ht / 2), rng.uniform(0.12, 0.22), ht / 2, trunk)
+                    leaves = Texture(
+                        base=rng.uniform(-0.9, -0.2),
+                        blocks_amp=0.6,
+                        blocks_cell=(0.5, 0.5),
+                        blocks_octaves=3,
+                        blocks_rotate=True,
+                        blob_amp=0.7,
+                        blob_scale=0.5,
+                        blob_threshold=0.55,
+                    )
+                    for _ in range(2):
+                        s = rng.uniform(1.0, 1.8)
+                        c = (
+                            xt + rng.normal(0, 0.3),
+                            y_pole + rng.normal(0, 0.3),
+                            ground_z + ht + s * rng.uniform(0.6, 1.0),
+                        )
+                        b.add_box(
+                            c, (s, s * rng.uniform(0.8, 1.0), s * 0.8), leaves, yaw=rng.uniform(0, np.pi)
+                        )
+            if rng.random() < 0.4:
+                xb = x + rng.uniform(2.0, 6.0)
+                b.add_box(
+                    (xb, side * (rw + 1.2), ground_z + kerb_h + 0.45),
+                    (0.3, 0.3, 0.45),
+                    _object_texture(rng, 0.25),
+                    yaw=rng.uniform(0, 1),
+                )
+            x += ps * rng.uniform(0.7, 1.3)
+    if close_end:
+        # a building closing the street beyond its end
+        half_w = rw + sw + 20.0
+        end = _facade_texture(rng, 2 * half_w, 25.0, origin_u=-half_w)
+        b.add_rect((x1, 0.0, ground_z + 12.5), ey, ez, half_w, 12.5, end)
+    b.keep = None
 
 
 def street_scene(
@@ -473,141 +748,243 @@ def street_scene(
     and trees (trunk and a crown of boxes) on the sidewalks, and bins and bollards in between. A
     camera 1.4 m above the road centre sees these objects at about 4 to 50 m.
     """
-    if not length_m > 0 or not road_half_width_m > 0 or not sidewalk_width_m > 0:
+    if not length_m > 0:
         raise ConfigError("street_scene: length_m, road_half_width_m and sidewalk_width_m must be > 0")
-    if not 0 <= car_density <= 1 or not 0 <= tree_prob <= 1 or not pole_spacing_m > 0:
-        raise ConfigError("street_scene: car_density and tree_prob must lie in [0, 1], pole_spacing_m > 0")
+    style = _StreetStyle(
+        road_half_width_m, sidewalk_width_m, tuple(building_height_m), car_density, pole_spacing_m, tree_prob
+    )
     rng = np.random.default_rng(seed)
     b = SceneBuilder(seed=int(rng.integers(2**31)), light_dir=(0.5, -0.4, 0.75), sky_log=1.3)
     x0, x1 = -40.0, length_m + 60.0
-    ex, ey, ez = np.eye(3)
-    rw = road_half_width_m
-    road = Texture(
-        base=-0.45,
-        blocks_amp=0.2,
-        blocks_cell=(0.9, 0.9),
-        blocks_octaves=3,
-        blocks_ratio=0.4,
-        blocks_rotate=True,
-        blob_amp=-0.3,
-        blob_scale=1.5,
-        blob_threshold=0.62,
-        pattern="road",
-        pattern_params={
-            "dash_length": 3.0,
-            "dash_period": 9.0,
-            "line_width": 0.15,
-            "edge_v": rw - 0.35,
-            "amp": 1.3,
-        },
+    ranges = {-1.0: (x0, x1), 1.0: (x0, x1)}
+    _street_segment(b, rng, style, (x0, x1), ranges, ranges)
+    return b.build()
+
+
+def simplify_path(
+    path_xyz: np.ndarray,
+    tolerance_m: float = 1.0,
+    vertical_tolerance_m: float = 0.1,
+    min_piece_m: float = 8.0,
+) -> np.ndarray:
+    """Vertices (K, 3) of a polyline that follows ``path_xyz`` (N, 3) [m] (z up) with few straight pieces.
+
+    Douglas–Peucker keeps every point within ``tolerance_m`` horizontally and about
+    ``vertical_tolerance_m`` vertically of the polyline (z is scaled by their ratio, so a road that
+    follows the pieces stays under a camera that follows the path); then vertices are removed, the
+    one that bends the polyline least first, until every piece is at least ``min_piece_m`` long
+    (which may exceed the tolerances on tight wiggles). The first and last points are always kept.
+    """
+    p = np.asarray(path_xyz, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 2 or not np.all(np.isfinite(p)):
+        raise InputError(f"path_xyz must be a finite (N, 3) array with N >= 2, got shape {p.shape}")
+    if not tolerance_m > 0 or not vertical_tolerance_m > 0 or not min_piece_m >= 0:
+        raise ConfigError("simplify_path: tolerance_m and vertical_tolerance_m must be > 0, min_piece_m >= 0")
+    q = p * np.array([1.0, 1.0, tolerance_m / vertical_tolerance_m])
+    keep = np.zeros(len(q), dtype=bool)
+    keep[[0, -1]] = True
+    stack = [(0, len(q) - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j <= i + 1:
+            continue
+        a, d = q[i], q[j] - q[i]
+        rel = q[i + 1 : j] - a
+        n2 = d @ d
+        if n2 > 1e-18:
+            t = np.clip(rel @ d / n2, 0.0, 1.0)
+            dist = np.linalg.norm(rel - t[:, None] * d, axis=1)
+        else:
+            dist = np.linalg.norm(rel, axis=1)
+        k = int(np.argmax(dist))
+        if dist[k] > tolerance_m:
+            m = i + 1 + k
+            keep[m] = True
+            stack += [(i, m), (m, j)]
+    idx = list(np.flatnonzero(keep))
+    while len(idx) > 2:
+        lengths = np.linalg.norm(np.diff(p[idx, :2], axis=0), axis=1)
+        short = int(np.argmin(lengths))
+        if lengths[short] >= min_piece_m:
+            break
+        # drop the interior vertex at either end of the shortest piece whose removal deviates least
+        candidates = [v for v in (short, short + 1) if 0 < v < len(idx) - 1]
+        cost = []
+        for v in candidates:
+            a, c = q[idx[v - 1]], q[idx[v + 1]]
+            d = c - a
+            t = np.clip((q[idx[v]] - a) @ d / max(d @ d, 1e-18), 0.0, 1.0)
+            cost.append(np.linalg.norm(q[idx[v]] - a - t * d))
+        del idx[candidates[int(np.argmin(cost))]]
+    return p[idx]
+
+
+def _piece_frame(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``T_world_local`` (4, 4): origin a, x along a -> b (with its slope), z the up direction tilted back."""
+    x = (b - a) / np.linalg.norm(b - a)
+    z = np.array([0.0, 0.0, 1.0]) - x * x[2]
+    z /= np.linalg.norm(z)
+    return make_pose(np.stack([x, np.cross(z, x), z], axis=1), a)
+
+
+def _footprint_hits_corridor(
+    centre: np.ndarray,
+    R: np.ndarray,
+    half: np.ndarray,
+    corridor: tuple[np.ndarray, np.ndarray, float, float, float],
+) -> bool:
+    """Whether the ground-plane shadow of a primitive's box overlaps a corridor rectangle.
+
+    The shadow of a box is the zonogon ``c + sum_j s_j g_j`` (|s_j| <= 1, g_j its half axes in xy),
+    so a separating-axis test over the corridor's two axes and the g_j's normals is exact.
+    """
+    origin, axis, a, b, w = corridor
+    g = (R * half[None, :])[:2].T  # (3, 2) half axes projected to the ground
+    normal = np.array([-axis[1], axis[0]])
+    centre_c = origin + axis * (a + b) / 2
+    axes = [axis, normal] + [np.array([-v[1], v[0]]) / n for v in g if (n := np.hypot(*v)) > 1e-9]
+    d = centre[:2] - centre_c
+    for n in axes:
+        reach = np.abs(g @ n).sum() + abs(n @ axis) * (b - a) / 2 + abs(n @ normal) * w
+        if abs(n @ d) > reach:
+            return False
+    return True
+
+
+def _resample_track(xy: np.ndarray, step_m: float) -> np.ndarray:
+    """Points (M, 2) along the polyline ``xy`` (N, 2) about ``step_m`` apart, both ends kept."""
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
+    if s[-1] < 1e-9:
+        return xy[[0, -1]]
+    t = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / step_m)) + 1))
+    keep = np.r_[True, np.diff(s) > 0]  # np.interp needs increasing abscissae (a car standing still)
+    return np.stack([np.interp(t, s[keep], xy[keep, 0]), np.interp(t, s[keep], xy[keep, 1])], axis=1)
+
+
+def street_scene_along(
+    path_xyz: np.ndarray,
+    seed: int = 0,
+    *,
+    tolerance_m: float = 1.0,
+    vertical_tolerance_m: float = 0.1,
+    min_piece_m: float = 8.0,
+    behind_m: float = 20.0,
+    ahead_m: float = 60.0,
+    heading: tuple[float, float] | None = None,
+    clearance_m: float = 1.5,
+    road_half_width_m: float = 4.5,
+    sidewalk_width_m: float = 3.0,
+    building_height_m: tuple[float, float] = (8.0, 22.0),
+    car_density: float = 0.6,
+    pole_spacing_m: float = 18.0,
+    tree_prob: float = 0.5,
+) -> Scene:
+    """A street like :func:`street_scene` whose road centre follows a ground track (world z up).
+
+    Args:
+        path_xyz: (N, 3) ground-track points [m] in driving order, e.g. a camera's positions
+            lowered by its height above the road; the road surface passes through them.
+        seed: layout seed.
+        tolerance_m, vertical_tolerance_m, min_piece_m: how the track is cut into straight pieces
+            (:func:`simplify_path`); each piece becomes one street segment, pitched with its slope.
+        behind_m, ahead_m: the first piece is extended backwards and the last forwards by these [m]
+            (the street ends there in a closing building).
+        heading: (dx, dy) driving direction used when the track is shorter than ``min_piece_m``
+            (a car standing still); default from the first to the last point, else +x.
+        clearance_m: no object comes closer than this to the track [m] (horizontally).
+        road_half_width_m ...: the cross-section and furniture, as in :func:`street_scene`.
+
+    At a joint the road of each piece is extended just enough to close the wedge on the outer side
+    of the turn, sidewalks and building rows on the outer side are lengthened to meet, and those on
+    the inner side are shortened to end where they would run into the next piece. A building, car,
+    pole, tree or bin whose ground shadow reaches into the road of any other piece, or within
+    ``clearance_m`` of the track, is left out, so a camera that follows the track never drives into
+    an object.
+    """
+    style = _StreetStyle(
+        road_half_width_m, sidewalk_width_m, tuple(building_height_m), car_density, pole_spacing_m, tree_prob
     )
-    b.add_rect(((x0 + x1) / 2, 0.0, 0.0), ex, ey, (x1 - x0) / 2, rw, road)
-    kerb_h = 0.14
-    for side in (-1.0, 1.0):
-        walk = Texture(
-            base=rng.uniform(-0.3, 0.2),
-            blocks_amp=0.2,
-            blocks_cell=(2.0, 2.0),
-            blocks_octaves=3,
-            blob_amp=-0.25,
-            blob_scale=1.0,
-            blob_threshold=0.65,
-            pattern="grid",
-            pattern_params={"period_u": 0.6, "period_v": 0.6, "line_width": 0.03, "amp": -0.35},
+    for name, v in (("behind_m", behind_m), ("ahead_m", ahead_m), ("clearance_m", clearance_m)):
+        if not v >= 0:
+            raise ConfigError(f"street_scene_along: {name} must be >= 0, got {v}")
+    vertices = simplify_path(path_xyz, tolerance_m, vertical_tolerance_m, min_piece_m)
+    span = np.linalg.norm(vertices[-1, :2] - vertices[0, :2])
+    if len(vertices) == 2 and span < max(min_piece_m, 0.5):
+        # too short to give a direction of its own: one piece of min_piece_m along the heading
+        if heading is not None:
+            h = np.array([heading[0], heading[1], 0.0], dtype=np.float64)
+        elif span > 0.5:
+            h = np.append(vertices[-1, :2] - vertices[0, :2], 0.0)
+        else:
+            h = np.array([1.0, 0.0, 0.0])
+        h = _unit(h, "heading")
+        vertices = np.stack([vertices[0], vertices[0] + h * max(min_piece_m, span, 1.0)])
+    n = len(vertices) - 1
+    frames = [_piece_frame(vertices[k], vertices[k + 1]) for k in range(n)]
+    lengths = [float(np.linalg.norm(vertices[k + 1] - vertices[k])) for k in range(n)]
+    # signed turn at each interior vertex (+ left), tan of half of it, capped for hairpins
+    turn = np.zeros(n + 1)
+    for k in range(1, n):
+        a, c = frames[k - 1][:2, 0], frames[k][:2, 0]
+        turn[k] = np.arctan2(a[0] * c[1] - a[1] * c[0], a @ c)
+    tan_half = np.minimum(np.tan(np.abs(turn) / 2), 2.5)
+    rw, front = style.road_half_width_m, style.road_half_width_m + style.sidewalk_width_m
+    corridors = []
+    for k in range(n):
+        axis = frames[k][:2, 0] / np.linalg.norm(frames[k][:2, 0])
+        start = -behind_m if k == 0 else -rw * tan_half[k]
+        end = lengths[k] + (ahead_m if k == n - 1 else rw * tan_half[k + 1])
+        corridors.append((frames[k][:2, 3], axis, start, end, rw))
+    own = np.arange(n)
+    # A tube of clearance_m around the track itself, for every piece: where the pieces cut a tight
+    # corner (min_piece_m), the track strays from the piece's centre line towards the parked cars.
+    track = _resample_track(np.asarray(path_xyz, dtype=np.float64)[:, :2], 1.0)
+    for a, c in itertools.pairwise(track):
+        length = np.linalg.norm(c - a)
+        axis = (c - a) / length if length > 1e-9 else np.array([1.0, 0.0])
+        corridors.append((a, axis, -clearance_m, length + clearance_m, clearance_m))
+    own = np.r_[own, np.full(len(track) - 1, -1)]  # the piece whose own road a corridor is (-1: none)
+    # bounding circles of the corridors, to test each primitive only against those nearby
+    circle_c = np.array([o + ax * (x0 + x1) / 2 for o, ax, x0, x1, _ in corridors])
+    circle_r = np.array([np.hypot((x1 - x0) / 2, w) for _, _, x0, x1, w in corridors])
+
+    def ends(k: int, side: float, inner_cut: float, outer_add: float) -> tuple[float, float]:
+        """(x0, x1) along piece k for one side: shorter on the inner side of a turn, longer outside."""
+        x0 = -behind_m if k == 0 else (-outer_add if side * turn[k] < 0 else inner_cut) * tan_half[k]
+        if k == n - 1:
+            x1 = lengths[k] + ahead_m
+        else:
+            x1 = lengths[k] + (outer_add if side * turn[k + 1] < 0 else -inner_cut) * tan_half[k + 1]
+        return x0, max(x1, x0 + 0.5)
+
+    rng = np.random.default_rng(seed)
+    b = SceneBuilder(seed=int(rng.integers(2**31)), light_dir=(0.5, -0.4, 0.75), sky_log=1.3)
+    for k in range(n):
+
+        def keep(kind, centre, R, half, k=k) -> bool:
+            near = np.linalg.norm(circle_c - centre[:2], axis=1) <= circle_r + np.linalg.norm(half)
+            near &= own != k  # a piece's own road holds its parked cars
+            hits = (_footprint_hits_corridor(centre, R, half, corridors[j]) for j in np.flatnonzero(near))
+            return not any(hits)
+
+        b.frame = frames[k]
+        road_x = (corridors[k][2] - (0.2 if k else 0.0), corridors[k][3] + (0.2 if k < n - 1 else 0.0))
+        ground = {s: ends(k, s, rw, front) for s in (-1.0, 1.0)}
+        objects = {s: ends(k, s, front, front) for s in (-1.0, 1.0)}
+        # alternate pieces 1 cm apart, so that overlapping road ends never z-fight
+        _street_segment(
+            b,
+            rng,
+            style,
+            road_x,
+            ground,
+            objects,
+            clip_buildings=True,
+            close_end=k == n - 1,
+            ground_z=0.01 * (k % 2),
+            keep=keep,
         )
-        yc = side * (rw + sidewalk_width_m / 2)
-        b.add_rect(((x0 + x1) / 2, yc, kerb_h), ex, ey, (x1 - x0) / 2, sidewalk_width_m / 2, walk)
-        kerb = Texture(base=0.3, blocks_amp=0.3, blocks_cell=(1.0, 1.0), blocks_octaves=2)
-        b.add_rect(((x0 + x1) / 2, side * rw, kerb_h / 2), ex, ez, (x1 - x0) / 2, kerb_h / 2, kerb)
-        # buildings
-        x = x0
-        front = rw + sidewalk_width_m
-        prev_y = None
-        while x < x1:
-            width = rng.uniform(8.0, 26.0)
-            height = rng.uniform(*building_height_m)
-            setback = front + rng.choice([0.0, 0.0, rng.uniform(0.5, 3.0)])
-            y_face = side * setback
-            xc = x + width / 2
-            tex = _facade_texture(rng, width, height, origin_u=-width / 2)
-            # u along +x, v up; the facade's normal is irrelevant (two-sided)
-            b.add_rect((xc, y_face, height / 2), ex, ez, width / 2, height / 2, tex)
-            if prev_y is not None and abs(prev_y - y_face) > 1e-6:
-                # side wall closing the step between two setbacks
-                ya, yb = sorted((abs(prev_y), abs(y_face)))
-                wall = _object_texture(rng, 2.0, rotate=False)
-                b.add_rect((x, side * (ya + yb) / 2, height / 2), ey, ez, (yb - ya) / 2, height / 2, wall)
-            # the ground strip between sidewalk and a set-back facade
-            if setback > front + 1e-6:
-                strip = _object_texture(rng, 1.0)
-                b.add_rect(
-                    (xc, side * (front + setback) / 2, kerb_h),
-                    ex,
-                    ey,
-                    width / 2,
-                    (setback - front) / 2,
-                    strip,
-                )
-            prev_y = y_face
-            x += width
-        # parked cars along the kerb
-        x = x0 + rng.uniform(0.0, 4.0)
-        while x < x1 - 5.0:
-            slot = rng.uniform(5.2, 6.5)
-            if rng.random() < car_density:
-                yaw = 0.0 if side < 0 else np.pi
-                _add_car(b, rng, x + slot / 2, side * (rw - 1.25), yaw + rng.normal(0.0, 0.03))
-            x += slot
-        # poles, lamps, signs, trees, bins
-        x = x0 + rng.uniform(0.0, pole_spacing_m)
-        while x < x1:
-            y_pole = side * (rw + 0.6)
-            h = rng.uniform(3.5, 8.0)
-            r = rng.uniform(0.05, 0.14)
-            metal = Texture(
-                base=rng.uniform(-1.0, 0.3), blocks_amp=0.4, blocks_cell=(0.3, h / 3), blocks_octaves=2
-            )
-            b.add_cylinder((x, y_pole, h / 2), r, h / 2, metal)
-            if rng.random() < 0.5:
-                b.add_box((x, y_pole - side * 0.5, h), (0.25, 0.6, 0.1), _object_texture(rng, 0.3))
-            else:
-                sign = Texture(
-                    base=rng.uniform(-0.5, 0.9), blocks_amp=1.2, blocks_cell=(0.3, 0.3), blocks_octaves=1
-                )
-                b.add_rect((x - 0.05, y_pole, h - 0.5), ey, ez, 0.35, 0.35, sign)
-            if rng.random() < tree_prob:
-                xt = x + pole_spacing_m / 2
-                trunk = Texture(base=-0.9, blocks_amp=0.5, blocks_cell=(0.2, 0.5), blocks_octaves=3)
-                ht = rng.uniform(2.5, 3.5)
-                b.add_cylinder((xt, y_pole, ht / 2), rng.uniform(0.12, 0.22), ht / 2, trunk)
-                leaves = Texture(
-                    base=rng.uniform(-0.9, -0.2),
-                    blocks_amp=0.6,
-                    blocks_cell=(0.5, 0.5),
-                    blocks_octaves=3,
-                    blocks_rotate=True,
-                    blob_amp=0.7,
-                    blob_scale=0.5,
-                    blob_threshold=0.55,
-                )
-                for _ in range(2):
-                    s = rng.uniform(1.0, 1.8)
-                    c = (xt + rng.normal(0, 0.3), y_pole + rng.normal(0, 0.3), ht + s * rng.uniform(0.6, 1.0))
-                    b.add_box(c, (s, s * rng.uniform(0.8, 1.0), s * 0.8), leaves, yaw=rng.uniform(0, np.pi))
-            if rng.random() < 0.4:
-                xb = x + rng.uniform(2.0, 6.0)
-                b.add_box(
-                    (xb, side * (rw + 1.2), kerb_h + 0.45),
-                    (0.3, 0.3, 0.45),
-                    _object_texture(rng, 0.25),
-                    yaw=rng.uniform(0, 1),
-                )
-            x += pole_spacing_m * rng.uniform(0.7, 1.3)
-    # a building closing the street beyond its end
-    end = _facade_texture(
-        rng, 2 * (rw + sidewalk_width_m + 20.0), 25.0, origin_u=-(rw + sidewalk_width_m + 20.0)
-    )
-    b.add_rect((x1, 0.0, 12.5), ey, ez, rw + sidewalk_width_m + 20.0, 12.5, end)
+    b.frame = None
     return b.build()
 
 

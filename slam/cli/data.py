@@ -2,13 +2,26 @@
 
 slam-data list
 slam-data generate synthetic_street [--out DIR]
+slam-data generate synthetic_street --trajectory FILE [--calibration-dir DIR] [--trajectory-start S]
+    [--duration S] [--resolution-scale F] [--out DIR]
 slam-data info synthetic_street_tiny
+
+``--trajectory`` drives the street sequence along a recorded path: a TUM file of T_world_left, or
+a DSEC LiDAR-IMU odometry bag (T_world_lidar) with ``--calibration-dir`` holding the drive's
+cam_to_cam.yaml and cam_to_lidar.yaml, e.g. the real zurich_city_04a drive from 131 s on::
+
+    slam-data generate synthetic_street --trajectory lidar_imu_odometry_pose.bag \\
+        --calibration-dir zurich_city_04/ --trajectory-start 131 --duration 10 --out zc04_sim
+
+The street is laid out along the path (see sequences.synthetic.generate). Without ``--out`` the
+result is cached under a key that includes the files' contents.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 from core.errors import InputError
@@ -18,6 +31,7 @@ from sequences.registry import (
     cache_root,
     discover_sequences,
     ensure_synthetic,
+    ensure_synthetic_spec,
     open_sequence,
     synthetic_path,
 )
@@ -34,6 +48,21 @@ def _parser() -> argparse.ArgumentParser:
     gen.add_argument("names", nargs="+", metavar="NAME", help="synthetic sequence names")
     gen.add_argument(
         "--out", type=Path, help="write into this new folder instead of the cache (one name only)"
+    )
+    gen.add_argument(
+        "--trajectory",
+        type=Path,
+        help="drive along this path: TUM file of T_world_left, or a DSEC odometry .bag (street only)",
+    )
+    gen.add_argument(
+        "--calibration-dir", type=Path, help="folder with cam_to_cam.yaml and cam_to_lidar.yaml (for a .bag)"
+    )
+    gen.add_argument(
+        "--trajectory-start", type=float, default=0.0, metavar="S", help="seconds after the file's first pose"
+    )
+    gen.add_argument("--duration", type=float, metavar="S", help="length of the sequence [s]")
+    gen.add_argument(
+        "--resolution-scale", type=float, metavar="F", help="scale both sensors, e.g. 0.25 for a quick look"
     )
     info = sub.add_parser("info", help="JSON: cameras, time range, events, ground truth, pose source")
     info.add_argument("name", help="a registered name or a folder in the DSEC layout")
@@ -53,10 +82,39 @@ def _list(data_root: Path | None) -> None:
         print(f"  {item.name:28s} {item.description}{cached}")
 
 
-def _generate(names: list[str], out: Path | None) -> None:
+def _spec_overrides(args: argparse.Namespace) -> dict:
+    """Spec fields set on the command line (none: the registered spec as it is)."""
+    if args.trajectory is None and (args.calibration_dir is not None or args.trajectory_start != 0.0):
+        raise InputError("--calibration-dir and --trajectory-start need --trajectory FILE")
+    overrides = {}
+    if args.trajectory is not None:
+        overrides["trajectory_file"] = str(args.trajectory)
+        overrides["trajectory_start_s"] = args.trajectory_start
+        if args.calibration_dir is not None:
+            overrides["calibration_dir"] = str(args.calibration_dir)
+    if args.duration is not None:
+        overrides["duration_s"] = args.duration
+    if args.resolution_scale is not None:
+        overrides["resolution_scale"] = args.resolution_scale
+    return overrides
+
+
+def _generate(names: list[str], out: Path | None, overrides: dict | None = None) -> None:
     unknown = [n for n in names if n not in SYNTHETIC]
     if unknown:
         raise InputError(f"not synthetic sequence(s): {', '.join(unknown)}; known: {', '.join(SYNTHETIC)}")
+    if overrides:
+        if len(names) != 1:
+            raise InputError("--trajectory, --duration and --resolution-scale take exactly one sequence name")
+        spec = SYNTHETIC[names[0]]
+        if "trajectory_file" in overrides and spec.scene != "street":
+            raise InputError(f"--trajectory needs a street sequence; {names[0]} is a {spec.scene} scene")
+        spec = replace(spec, **overrides)
+        if out is None:
+            print(ensure_synthetic_spec(spec, names[0]))
+        else:
+            print(generate_synthetic_sequence(spec, out, name=names[0]))
+        return
     if out is not None:
         if len(names) != 1:
             raise InputError("--out takes exactly one sequence name")
@@ -111,7 +169,7 @@ def _main(argv: list[str] | None) -> int:
     if args.command == "list":
         _list(args.data_root)
     elif args.command == "generate":
-        _generate(args.names, args.out)
+        _generate(args.names, args.out, _spec_overrides(args))
     else:
         _info(args.name, args.data_root, args.poses)
     return 0
