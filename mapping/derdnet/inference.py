@@ -4,6 +4,11 @@ Per selected pixel: Sub-DSI (flipped near -> far, divided by its max; :mod:`mapp
 -> every network -> mean of the RAW outputs (the reference's ``AveragedNetwork``) -> clip to [0, 1]
 -> ``z = zmin + y (zmax - zmin)`` (normalised LINEAR depth, the checkpoint's range).
 
+The networks run through :class:`~mapping.derdnet.fast_forward.FastDerdNet` (packed weights, GEMM
+conv and GRU; 1.3-1.6x the nn.Module forward on one CPU thread, and it keeps scaling with threads on
+shared cores where the module's intra-op threading collapses) unless ``fast=False`` asks for the
+nn.Module forward; both give the same numbers to float32 round-off.
+
 Multi-pixel networks predict the 3x3 neighbourhood of each selected pixel (outputs row-major: row
 offset -1..+1 outer, column offset -1..+1 inner). Where neighbourhoods overlap we AVERAGE the
 predictions; the reference code lets the last write win instead. The depth map then covers the 3x3
@@ -24,6 +29,7 @@ import torch
 from core.errors import ConfigError, InputError
 from mapping.depth_map import SemiDenseDepth
 from mapping.derdnet.checkpoints import DerdNetCheckpoint, load_checkpoint
+from mapping.derdnet.fast_forward import FastDerdNet
 from mapping.derdnet.model import MULTIPIXEL_OUTPUTS, DerdNet
 from mapping.derdnet.subdsi import extract_sub_dsis, selected_pixels
 from mapping.dsi import Dsi
@@ -122,8 +128,13 @@ def _on_device(net: DerdNet, device: torch.device) -> DerdNet:
     return copy.deepcopy(net).to(device).eval()
 
 
-def ensemble_forward(nets: Sequence[DerdNet], sub_dsis: torch.Tensor) -> torch.Tensor:
-    """Mean of the raw outputs of ``nets`` (B, outputs), then clipped to [0, 1]; the reference's order."""
+def ensemble_forward(nets: Sequence[DerdNet] | FastDerdNet, sub_dsis: torch.Tensor) -> torch.Tensor:
+    """Mean of the raw outputs of ``nets`` (B, outputs), then clipped to [0, 1]; the reference's order.
+
+    ``nets``: the nn.Modules (in eval mode), or a :class:`FastDerdNet` pack of them (same result).
+    """
+    if isinstance(nets, FastDerdNet):
+        return nets(sub_dsis).clamp_(0.0, 1.0)
     total = nets[0](sub_dsis)
     for net in nets[1:]:
         total = total + net(sub_dsis)
@@ -135,8 +146,21 @@ def _check_batch_size(batch_size: int) -> None:
         raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
 
 
+def _networks(
+    checkpoints: Sequence[DerdNetCheckpoint], device: torch.device, fast: bool
+) -> list[DerdNet] | FastDerdNet:
+    """What :func:`ensemble_forward` runs: a FastDerdNet pack (cached per net) or eval-mode nn.Modules."""
+    if fast:
+        return FastDerdNet([c.net for c in checkpoints], device=device)
+    return [_on_device(c.net, device) for c in checkpoints]
+
+
 def _forward_chunks(
-    nets: Sequence[DerdNet], sub_dsis: np.ndarray, out: np.ndarray, batch_size: int, device: torch.device
+    nets: Sequence[DerdNet] | FastDerdNet,
+    sub_dsis: np.ndarray,
+    out: np.ndarray,
+    batch_size: int,
+    device: torch.device,
 ) -> None:
     with torch.inference_mode():
         for start in range(0, len(sub_dsis), batch_size):
@@ -151,12 +175,14 @@ def predict_normalised(
     batch_size: int = DEFAULT_BATCH_SIZE,
     device: str | torch.device = "cpu",
     num_threads: int | None = None,
+    fast: bool = True,
 ) -> np.ndarray:
     """Clipped normalised depth of prepared Sub-DSIs.
 
     Args:
         sub_dsis: (N, D, S, S) float32 as :func:`extract_sub_dsis` makes them (near -> far, max 1).
         models: one checkpoint or an ensemble (outputs averaged raw, then clipped).
+        fast: the packed fast forward (default) or, False, the nn.Module forward (same result).
 
     Returns:
         (N, outputs) float32 in [0, 1].
@@ -164,7 +190,7 @@ def predict_normalised(
     checkpoints = _as_checkpoints(models)
     _check_batch_size(batch_size)
     dev = resolve_device(device)
-    nets = [_on_device(c.net, dev) for c in checkpoints]
+    nets = _networks(checkpoints, dev, fast)
     sub_dsis = np.ascontiguousarray(sub_dsis, np.float32)
     out = np.empty((len(sub_dsis), checkpoints[0].metadata.outputs), np.float32)
     with thread_limit(num_threads):
@@ -204,6 +230,7 @@ def predict_depth(
     batch_size: int = DEFAULT_BATCH_SIZE,
     device: str | torch.device = "cpu",
     num_threads: int | None = None,
+    fast: bool = True,
 ) -> SemiDenseDepth:
     """DERD-Net depth at the selected pixels of a DSI.
 
@@ -218,6 +245,7 @@ def predict_depth(
         batch_size: Sub-DSIs per forward pass (memory: batch_size * D * S^2 * 4 bytes).
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
         num_threads: torch / numba threads during the call (None: leave as they are).
+        fast: the packed fast forward (default) or, False, the nn.Module forward (same result).
 
     Returns:
         SemiDenseDepth with float32 depth [m] at the predicted pixels, NaN elsewhere; its confidence
@@ -248,7 +276,7 @@ def predict_depth(
         raise InputError(f"the mask must be bool (or integer 0/1), got {mask.dtype}")
     _check_batch_size(batch_size)
     dev = resolve_device(device)
-    nets = [_on_device(c.net, dev) for c in checkpoints]
+    nets = _networks(checkpoints, dev, fast)
 
     with thread_limit(num_threads):
         confidence, _ = confidence_and_argmax(votes)

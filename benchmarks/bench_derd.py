@@ -1,0 +1,189 @@
+"""DERD-Net inference speed: Sub-DSIs per second, GFLOP/s against a matmul peak, a 500-pixel depth map.
+
+All in one run, variants interleaved per repeat (the cores may be shared), medians reported:
+
+* the float32 matmul peak: ``torch.mm`` of two 2048x2048 float32 matrices with the same thread count;
+* Sub-DSIs per second of the fast forward (:class:`FastDerdNet`) for a single-pixel and a
+  multi-pixel network (``--planes`` x 7x7 random Sub-DSIs, ``--batch`` per call), and of the plain
+  nn.Module forward on the first ``--module-batch`` of them (256: its fastest batch here);
+* achieved GFLOP/s = counted model FLOPs per Sub-DSI x Sub-DSIs/s, and its fraction of the peak.
+  The count is the model's multiply-adds x 2 (27 conv taps per conv output, GRU input and hidden
+  projections of every step, dense layers); biases and the gates' elementwise ops are not counted,
+  nor the zeros the banded-GEMM conv of the fast path also multiplies (5.4x the conv's count);
+* ``predict_depth`` on a 640x480x``--planes`` DSI with 500 selected pixels and an ensemble of two
+  single-pixel networks, whole call (confidence map, Sub-DSI gather, networks, depth map), fast vs
+  ``fast=False``; plus the network share of it (``predict_normalised`` on its 500 Sub-DSIs).
+
+The fast and module outputs are compared on the benchmark inputs (max |difference|). Rates come
+from wall time; ``*_per_cpu_s`` also from the process's CPU time, which other jobs on shared cores
+inflate less. The last line is one JSON object.
+
+Usage: python benchmarks/bench_derd.py [--threads 2] [--planes 100] [--batch 2048] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from geometry.camera import PinholeCamera
+from mapping import DepthPlanes, Dsi, DsiGrid
+from mapping.derdnet import (
+    DerdNet,
+    DerdNetCheckpoint,
+    DerdNetMetadata,
+    extract_sub_dsis,
+    predict_depth,
+    predict_normalised,
+)
+from mapping.derdnet.fast_forward import FastDerdNet
+from mapping.derdnet.inference import thread_limit
+
+PEAK_SIZE = 2048
+MAP_PIXELS = 500
+
+
+def model_flops(
+    num_planes: int, radius: int = 3, outputs: int = 1, channels: int = 4, hidden: int = 100
+) -> int:
+    """Counted FLOPs (2 per multiply-add) of one Sub-DSI through DerdNet; see the module docstring."""
+    steps, inner = (num_planes + 1) // 2, 2 * radius - 1
+    features = channels * inner * inner
+    conv = steps * features * 27  # the full 3x3x3 kernel per output, as conv FLOP counters do
+    gru = steps * (features + hidden) * 3 * hidden
+    dense = hidden * hidden + hidden * outputs
+    return 2 * (conv + gru + dense)
+
+
+def timed(fn) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of the whole process: all threads) of one call."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
+def random_sub_dsis(rng: np.random.Generator, n: int, planes: int, side: int = 7) -> np.ndarray:
+    x = rng.random((n, planes, side, side), dtype=np.float32) ** 3
+    return x / x.reshape(n, -1).max(axis=1)[:, None, None, None]
+
+
+def checkpoint(net: DerdNet) -> DerdNetCheckpoint:
+    meta = DerdNetMetadata(net.radius, net.outputs, zmin_m=4.0, zmax_m=50.0, spacing="inverse")
+    return DerdNetCheckpoint(net.eval(), meta, "random")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=torch.get_num_threads())
+    ap.add_argument("--planes", type=int, default=100)
+    ap.add_argument("--batch", type=int, default=2048)
+    ap.add_argument("--module-batch", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    single, multi = DerdNet(3, 1).eval(), DerdNet(3, 9).eval()
+    fast_single, fast_multi = FastDerdNet(single), FastDerdNet(multi)
+    x = torch.from_numpy(random_sub_dsis(rng, args.batch, args.planes))
+    xm = x[: args.module_batch].clone()
+
+    # the 500-pixel map: random ray densities, 500 distinct pixels at least 3 px inside
+    h, w = 480, 640
+    votes = (rng.random((args.planes, h, w), dtype=np.float32) ** 4) * 10
+    grid = DsiGrid(
+        PinholeCamera(500.0, 500.0, w / 2, h / 2, (w, h)), DepthPlanes(4.0, 50.0, args.planes), np.eye(4)
+    )
+    dsi = Dsi(votes, grid)
+    mask = np.zeros((h, w), bool)
+    flat = rng.choice((h - 6) * (w - 6), MAP_PIXELS, replace=False)
+    mask[3 + flat // (w - 6), 3 + flat % (w - 6)] = True
+    ensemble = [checkpoint(DerdNet(3, 1)), checkpoint(DerdNet(3, 1))]
+    rows, cols = np.nonzero(mask)
+    map_sub = extract_sub_dsis(votes, rows, cols, 3)
+
+    cases = {
+        "peak": lambda: torch.mm(a, b),
+        "fast_single": lambda: fast_single(x),
+        "fast_multi": lambda: fast_multi(x),
+        "module_single": lambda: single(xm),
+        "module_multi": lambda: multi(xm),
+        "map_fast": lambda: predict_depth(dsi, mask, ensemble),
+        "map_module": lambda: predict_depth(dsi, mask, ensemble, fast=False),
+        "map_net_fast": lambda: predict_normalised(map_sub, ensemble),
+    }
+    a = torch.randn(PEAK_SIZE, PEAK_SIZE)
+    b = torch.randn(PEAK_SIZE, PEAK_SIZE)
+    times: dict[str, list[float]] = {k: [] for k in cases}
+    cpu: dict[str, list[float]] = {k: [] for k in cases}
+    with thread_limit(args.threads), torch.inference_mode():
+        for fn in cases.values():  # warm-up: numba compilation, packing, allocator
+            fn()
+        for _ in range(args.repeats):
+            for name, fn in cases.items():
+                wall, used = timed(fn)
+                times[name].append(wall)
+                cpu[name].append(used)
+        with torch.no_grad():
+            err_single = (fast_single(x[:256]) - single(x[:256])).abs().max().item()
+            err_multi = (fast_multi(x[:256]) - multi(x[:256])).abs().max().item()
+        fast_map = predict_depth(dsi, mask, ensemble).depth_m
+        module_map = predict_depth(dsi, mask, ensemble, fast=False).depth_m
+    med = {k: statistics.median(v) for k, v in times.items()}
+    med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
+
+    peak = 2 * PEAK_SIZE**3 / med["peak"] / 1e9
+    flops1 = model_flops(args.planes, outputs=1)
+    flops9 = model_flops(args.planes, outputs=9)
+    rate1, rate9 = args.batch / med["fast_single"], args.batch / med["fast_multi"]
+    mod1, mod9 = args.module_batch / med["module_single"], args.module_batch / med["module_multi"]
+    gflops1, gflops9 = rate1 * flops1 / 1e9, rate9 * flops9 / 1e9
+    for name, v in times.items():
+        runs = " ".join(f"{t * 1e3:.1f}" for t in v)
+        print(f"{name:14s} median {med[name] * 1e3:9.2f} ms (CPU {med_cpu[name] * 1e3:9.2f} ms) runs {runs}")
+    print(
+        f"peak {peak:.1f} GFLOP/s; MFLOP per Sub-DSI {flops1 / 1e6:.3f} (single), {flops9 / 1e6:.3f} (multi)"
+    )
+    print(
+        f"single: {rate1:.0f} Sub-DSIs/s = {gflops1:.1f} GFLOP/s ({gflops1 / peak:.0%}); module {mod1:.0f}/s"
+    )
+    print(
+        f"multi:  {rate9:.0f} Sub-DSIs/s = {gflops9:.1f} GFLOP/s ({gflops9 / peak:.0%}); module {mod9:.0f}/s"
+    )
+    result = {
+        "threads": args.threads,
+        "planes": args.planes,
+        "batch": args.batch,
+        "repeats": args.repeats,
+        "subdsi_per_s": round(rate1),
+        "subdsi_per_s_multipixel": round(rate9),
+        "module_subdsi_per_s": round(mod1),
+        "module_subdsi_per_s_multipixel": round(mod9),
+        "speedup_vs_module": round(rate1 / mod1, 1),
+        "speedup_vs_module_multipixel": round(rate9 / mod9, 1),
+        "model_flops_per_subdsi": flops1,
+        "model_flops_per_subdsi_multipixel": flops9,
+        "gflop_per_s": round(gflops1, 1),
+        "gflop_per_s_multipixel": round(gflops9, 1),
+        "matmul_peak_gflop_per_s": round(peak, 1),
+        "fraction_of_matmul_peak": round(gflops1 / peak, 3),
+        "fraction_of_matmul_peak_multipixel": round(gflops9 / peak, 3),
+        "ms_500px_map": round(med["map_fast"] * 1e3, 1),
+        "ms_500px_map_module": round(med["map_module"] * 1e3, 1),
+        "ms_500px_map_networks_only": round(med["map_net_fast"] * 1e3, 1),
+        # per CPU-second (all threads): less sensitive to other jobs taking the cores than wall time
+        "subdsi_per_cpu_s": round(args.batch / med_cpu["fast_single"]),
+        "module_subdsi_per_cpu_s": round(args.module_batch / med_cpu["module_single"]),
+        "matmul_peak_gflop_per_cpu_s": round(2 * PEAK_SIZE**3 / med_cpu["peak"] / 1e9, 1),
+        "max_abs_diff_vs_module": max(err_single, err_multi),
+        "max_abs_diff_500px_map_m": float(np.nanmax(np.abs(fast_map - module_map))),
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

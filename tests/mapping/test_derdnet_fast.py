@@ -1,0 +1,140 @@
+"""DERD-Net fast forward: the NumPy reference forward, ensembles, tiles and threads, the public API."""
+
+import numpy as np
+import pytest
+import torch
+from test_derdnet_inference import make_dsi, random_votes
+from test_derdnet_model import MULTI, SINGLE, as_numpy, numpy_forward, official, random_sub_dsis
+
+from core.errors import ConfigError, InputError
+from mapping.derdnet import DerdNet, DerdNetCheckpoint, DerdNetMetadata, predict_depth, predict_normalised
+from mapping.derdnet.fast_forward import FastDerdNet, conv_band_matrices
+
+torch.set_num_threads(1)
+
+
+def scaled_net(radius, outputs, seed, scale=3.0, **kw):
+    """Random init with larger weights than the default, so every nonlinearity is exercised."""
+    torch.manual_seed(seed)
+    net = DerdNet(radius, outputs, **kw).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.mul_(scale)
+    return net
+
+
+def run(fast, x):
+    return fast(torch.from_numpy(x)).numpy()
+
+
+@pytest.mark.parametrize(
+    ("radius", "outputs", "num_planes"),
+    [(2, 1, 50), (3, 1, 100), (3, 9, 100), (3, 9, 99), (4, 1, 120), (3, 1, 1), (3, 1, 2), (3, 9, 7)],
+)
+def test_fast_forward_matches_numpy_reference(radius, outputs, num_planes):
+    net = scaled_net(radius, outputs, radius * 100 + num_planes)
+    x = random_sub_dsis(np.random.default_rng(num_planes), 37, num_planes, 2 * radius + 1)
+    expected = numpy_forward(as_numpy(net), x)
+    assert np.abs(expected).max() > 0.05  # not a trivially zero output
+    for tile in (16, 37, 128):  # partial last tile, one exact tile, one tile larger than the batch
+        y = run(FastDerdNet(net, tile=tile), x)
+        assert y.shape == (37, outputs) and y.dtype == np.float32
+        assert np.max(np.abs(y - expected)) <= 1e-5
+
+
+@pytest.mark.parametrize("path", [SINGLE, MULTI], ids=["single", "multipixel"])
+def test_fast_forward_of_official_checkpoint_matches_numpy(path):
+    net = official(path)
+    x = random_sub_dsis(np.random.default_rng(1), 300, 100, 7)  # 3 tiles of 128, the last partial
+    expected = numpy_forward(as_numpy(net), x)
+    assert np.max(np.abs(run(FastDerdNet(net), x) - expected)) <= 1e-5
+
+
+@pytest.mark.parametrize(("outputs", "members"), [(1, 2), (9, 2), (1, 3)])
+def test_ensemble_is_the_mean_of_raw_member_outputs(outputs, members):
+    nets = [scaled_net(3, outputs, 10 + k) for k in range(members)]
+    x = random_sub_dsis(np.random.default_rng(3), 40, 100, 7)
+    expected = np.mean([numpy_forward(as_numpy(n), x) for n in nets], axis=0)
+    fast = FastDerdNet(nets, tile=16)
+    assert len(fast) == members
+    assert np.max(np.abs(run(fast, x) - expected)) <= 1e-5
+
+
+def test_conv_band_matrix_places_each_tap_at_its_pixel():
+    # One nonzero tap w[c=1, kd=2, kh=0, kw=2] = 5: feature (1, h, w) reads pixel (h, w + 2) of the
+    # plane after the centre one, with weight 5, and nothing else.
+    side, inner = 7, 5
+    weight = torch.zeros(4, 1, 3, 3, 3)
+    weight[1, 0, 2, 0, 2] = 5.0
+    band = conv_band_matrices(weight, side)
+    assert band.shape == (3, side * side, 4 * inner * inner)
+    expected = torch.zeros_like(band)
+    for h in range(inner):
+        for w in range(inner):
+            expected[2, h * side + w + 2, 1 * inner * inner + h * inner + w] = 5.0
+    assert torch.equal(band, expected)
+
+
+def test_threads_run_tiles_in_parallel_with_the_same_result():
+    net = scaled_net(3, 9, 5)
+    x = torch.from_numpy(random_sub_dsis(np.random.default_rng(4), 70, 100, 7))
+    fast = FastDerdNet(net, tile=16)
+    one = fast(x)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        two = fast(x)
+        assert torch.get_num_threads() == 2  # restored after the call
+    finally:
+        torch.set_num_threads(old)
+    assert torch.equal(one, two)
+
+
+def test_packing_follows_weight_updates_and_ignores_dropout():
+    net = scaled_net(3, 1, 6, dropout=0.5)
+    x = random_sub_dsis(np.random.default_rng(5), 8, 20, 7)
+    before = run(FastDerdNet(net), x)
+    net.train()  # dropout active in the module; the fast path has eval semantics
+    np.testing.assert_array_equal(run(FastDerdNet(net), x), before)
+    with torch.no_grad():
+        net.dense_output[3].bias.add_(1.0)  # in place: the cached pack must be renewed
+    after = run(FastDerdNet(net), x)
+    np.testing.assert_allclose(after, before + 1.0, atol=1e-5)
+    assert np.max(np.abs(after - numpy_forward(as_numpy(net), x))) <= 1e-5
+
+
+def test_empty_batch_and_bad_input_raise():
+    fast = FastDerdNet(DerdNet(3, 9))
+    assert fast(torch.zeros(0, 100, 7, 7)).shape == (0, 9)
+    with pytest.raises(InputError, match=r"\(B, D, 7, 7\)"):
+        fast(torch.zeros(2, 100, 5, 5))
+    with pytest.raises(InputError, match="float32"):
+        fast(torch.zeros(2, 100, 7, 7, dtype=torch.float64))
+    with pytest.raises(ConfigError, match="members differ"):
+        FastDerdNet([DerdNet(3, 1), DerdNet(3, 9)])
+    with pytest.raises(ConfigError, match="tile"):
+        FastDerdNet(DerdNet(3, 1), tile=0)
+    with pytest.raises(ConfigError, match="one or more"):
+        FastDerdNet([])
+
+
+def checkpoint(net):
+    meta = DerdNetMetadata(net.radius, net.outputs, zmin_m=4.0, zmax_m=50.0, spacing="inverse")
+    return DerdNetCheckpoint(net, meta, "random")
+
+
+@pytest.mark.parametrize("outputs", [1, 9])
+def test_public_api_uses_the_fast_path_with_the_module_result(outputs):
+    models = [
+        checkpoint(scaled_net(3, outputs, 20, scale=1.0)),
+        checkpoint(scaled_net(3, outputs, 21, scale=1.0)),
+    ]
+    x = random_sub_dsis(np.random.default_rng(6), 50, 100, 7)
+    fast = predict_normalised(x, models, batch_size=32)
+    module = predict_normalised(x, models, batch_size=32, fast=False)
+    np.testing.assert_allclose(fast, module, atol=1e-6)
+    dsi = make_dsi(random_votes((100, 14, 16), seed=7))
+    mask = np.ones((14, 16), bool)
+    a, b = predict_depth(dsi, mask, models), predict_depth(dsi, mask, models, fast=False)
+    np.testing.assert_array_equal(a.mask, b.mask)
+    np.testing.assert_allclose(a.depth_m, b.depth_m, atol=1e-4)  # metres: 1e-6 of the 46 m range
