@@ -1,0 +1,115 @@
+"""The paper's "reprojection" rows: depth from DSIs built with ground-truth poses against depth from the
+same events back-projected with other poses (tracked ones, or any estimate such as ES-PTAM's).
+
+For each pose source the sequence's DSIs are rebuilt along that trajectory (reference views included)
+and MC-EMVS argmax and DERD-Net depth are compared with the ground-truth depth at the same times. The
+relative change of each metric with respect to the ground-truth-pose run says how much the pose
+errors cost in depth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from core.errors import InputError
+from evaluation.depth_metrics import DepthMetrics
+from geometry.trajectory import Trajectory, format_time_range_s
+from sequences.sequence import Sequence
+from slam.depth_comparison import ComparisonConfig, ComparisonWeights, DepthComparison, run_depth_comparison
+
+# report.json names of the comparison's methods (the ensemble when there is one, else the member)
+REPORT_METHODS = {"mcemvs": ("argmax",), "derdnet": ("derdnet", "derdnet_member")}
+REPORT_FIELDS = ("mae_m", "median_ae_m", "bad_pix_pct", "n_points")
+
+
+@dataclass(frozen=True, eq=False)
+class PoseSourceDepth:
+    """Depth metrics of every pose source: ``metrics[source][method][filter]``."""
+
+    comparisons: dict[str, DepthComparison]
+    metrics: dict[str, dict[str, dict[str, DepthMetrics]]]
+
+    def relative_change(self, source: str, reference: str = "gt") -> dict[str, dict[str, dict[str, float]]]:
+        """(value(source) - value(reference)) / value(reference) of each report field."""
+        out: dict[str, dict[str, dict[str, float]]] = {}
+        for method, by_filter in self.metrics[source].items():
+            for name, metrics in by_filter.items():
+                base = self.metrics[reference][method][name].to_dict()
+                cur = metrics.to_dict()
+                out.setdefault(method, {})[name] = {
+                    key: (cur[key] - base[key]) / base[key] if base[key] else float("nan")
+                    for key in REPORT_FIELDS
+                }
+        return out
+
+    def to_dict(self) -> dict:
+        """``depth.<source>.<method>.<filter>.{metrics}`` plus ``relative_change`` per non-GT source."""
+        out: dict = {
+            source: {m: {f: v.to_dict() for f, v in by_f.items()} for m, by_f in by_m.items()}
+            for source, by_m in self.metrics.items()
+        }
+        if "gt" in self.metrics:
+            out["relative_change"] = {s: self.relative_change(s) for s in self.metrics if s != "gt"}
+        return out
+
+
+def _check_covers(trajectory: Trajectory, sequence: Sequence, source: str) -> None:
+    t0, t1 = sequence.time_range_us
+    if trajectory.end_us < t0 or trajectory.start_us > t1:
+        raise InputError(
+            f"the {source} poses cover {trajectory.time_range_s} but {sequence.name}'s events span "
+            f"{format_time_range_s(t0, t1)}; both must be on the sequence clock"
+        )
+
+
+def depth_by_pose_source(
+    sequence: Sequence,
+    poses: dict[str, Trajectory],
+    weights: ComparisonWeights,
+    *,
+    config: ComparisonConfig | None = None,
+    cameras: str = "stereo",
+    time_range_us: tuple[int, int] | None = None,
+    max_windows: int | None = None,
+    progress: bool = False,
+) -> PoseSourceDepth:
+    """Run the depth comparison once per pose source on the windows all sources cover.
+
+    Args:
+        sequence: the sequence (its own trajectory is the ground truth).
+        poses: ``T_world_left`` per source name, e.g. ``{"gt": seq.trajectory, "tracked": est}``.
+        weights: DERD-Net ensembles (``single`` is used for the ``derdnet`` rows).
+        cameras: ``"stereo"`` or ``"monocular"``.
+        time_range_us: restrict the windows; by default the span every source covers.
+    """
+    for source, trajectory in poses.items():
+        _check_covers(trajectory, sequence, source)
+    start = max(t.start_us for t in poses.values())
+    end = min(t.end_us for t in poses.values())
+    if time_range_us is not None:
+        start, end = max(start, time_range_us[0]), min(end, time_range_us[1])
+    comparisons, metrics = {}, {}
+    for source, trajectory in poses.items():
+        seq = dataclasses.replace(sequence, trajectory=trajectory, pose_source=source)
+        result = run_depth_comparison(
+            seq,
+            dataclasses.replace(weights, multi=()),
+            config=config,
+            time_range_us=(start, end),
+            max_windows=max_windows,
+            camera_setups=(cameras,),
+            progress=progress,
+        )
+        comparisons[source] = result
+        by_method: dict[str, dict[str, DepthMetrics]] = {}
+        for name, candidates in REPORT_METHODS.items():
+            for method in candidates:
+                found = {
+                    f: m for (c, meth, f), m in result.metrics.items() if c == cameras and meth == method
+                }
+                if found:
+                    by_method[name] = found
+                    break
+        metrics[source] = by_method
+    return PoseSourceDepth(comparisons, metrics)
