@@ -1,0 +1,223 @@
+"""``slam-run``: the toolkit's main job on a sequence, with a run folder and reports.
+
+    slam-run --sequence synthetic_street --mode reprojection --map-poses estimate.tum
+    slam-run --sequence zurich_city_04a --data-root /data/dsec --poses pose.bag --mode reprojection \\
+        --map-poses es-ptam/zurich_city_04_a/stamped_traj_estimate.txt
+
+``reprojection`` builds the sequence's DSIs with the ground-truth poses and again with the poses of
+``--map-poses`` (any TUM file of the left camera on the sequence clock, e.g. a tracker's estimate),
+predicts depth with MC-EMVS argmax and DERD-Net on both, and reports the depth metrics against GT,
+their relative change, and ATE / ARE of those poses (the paper's noisy-pose rows).
+
+The run folder (default ``runs/<sequence>/<time>/``, never an existing one) holds ``config.json``,
+``trajectories/{gt,map_poses}.tum``, ``report.json`` (schema in :func:`build_report`), ``report.md``
+and the plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from core.errors import ConfigError
+from evaluation.depth_metrics import DepthMetrics
+from evaluation.trajectory_metrics import TrajectoryErrors, trajectory_errors
+from evaluation.trajectory_plots import plot_errors_over_time, plot_top_view
+from sequences.registry import DEFAULT_SEQUENCE, open_sequence
+from sequences.tum import read_tum, write_tum
+from slam.cli.common import default_run_dir, fresh_output_dir, require_new_output_dir, run_cli
+from slam.depth_comparison import ComparisonConfig, ComparisonWeights, default_weights
+from slam.reprojection import REPORT_FIELDS, PoseSourceDepth, depth_by_pose_source
+
+REPORT_VERSION = 1
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="slam-run",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument(
+        "--sequence",
+        default=DEFAULT_SEQUENCE,
+        help="registered sequence (slam-data list) or a DSEC-layout folder",
+    )
+    parser.add_argument(
+        "--data-root", type=Path, help="folder with real datasets (default $DSEC_ROOT / $MVSEC_ROOT)"
+    )
+    parser.add_argument(
+        "--poses", type=Path, help="ground-truth poses: LiDAR-IMU odometry bag or TUM file (DSEC)"
+    )
+    parser.add_argument("--mode", choices=["reprojection"], default="reprojection", help="what to run")
+    parser.add_argument(
+        "--map-poses", type=Path, help="TUM file whose poses rebuild the DSIs (left camera, sequence clock)"
+    )
+    parser.add_argument("--time-range", nargs=2, type=float, metavar=("T0", "T1"), help="[s], sequence clock")
+    parser.add_argument("--max-windows", type=int, help="evaluate at most this many DSI windows")
+    parser.add_argument("--monocular", action="store_true", help="left-camera DSIs only (default: stereo)")
+    parser.add_argument("--num-planes", type=int, default=100, help="D of the DSIs (must match the weights)")
+    parser.add_argument(
+        "--weights",
+        nargs=2,
+        type=Path,
+        metavar=("EVEN", "ODD"),
+        help="DERD-Net ensemble (default: shipped weights)",
+    )
+    parser.add_argument(
+        "--alignment",
+        choices=["se3", "sim3", "none"],
+        default=None,
+        help="trajectory alignment for ATE/ARE (default: se3 stereo, sim3 monocular)",
+    )
+    parser.add_argument("--out", type=Path, help="new run folder (default runs/<sequence>/<time>)")
+    parser.add_argument("--threads", type=int, default=None, help="numba / torch threads (default: all)")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (DERD-Net)")
+    return parser
+
+
+def _metrics_subset(m: DepthMetrics) -> dict:
+    d = m.to_dict()
+    return {key: d[key] for key in REPORT_FIELDS}
+
+
+def build_report(
+    args: argparse.Namespace,
+    sequence_name: str,
+    depth: PoseSourceDepth,
+    errors: TrajectoryErrors,
+    timings_s: dict[str, float],
+) -> dict:
+    """``report.json``.
+
+    Schema (version 1)::
+
+        sequence, mode, cameras
+        tracking: {ate_rmse_m, are_rmse_deg, alignment, scale, num_pairs, ate_m: {...}, are_deg: {...}}
+                  (of the poses that rebuilt the DSIs, against ground truth)
+        depth: {<pose source>: {<method>: {<filter>: {mae_m, median_ae_m, bad_pix_pct, n_points}}},
+                relative_change: {<pose source>: {<method>: {<filter>: {same keys, relative}}}}}
+               pose sources "gt" and "tracked"; methods "mcemvs" (argmax) and "derdnet"
+        depth_full: all ten metrics, same nesting
+        timing_s: {dsi, fusion, selection, network, ...}
+    """
+    full = depth.to_dict()
+    short = {
+        source: {m: {f: _metrics_subset(v) for f, v in by_f.items()} for m, by_f in by_m.items()}
+        for source, by_m in depth.metrics.items()
+    }
+    short["relative_change"] = full.get("relative_change", {})
+    return {
+        "version": REPORT_VERSION,
+        "sequence": sequence_name,
+        "mode": args.mode,
+        "cameras": "monocular" if args.monocular else "stereo",
+        "tracking": errors.to_dict(),
+        "depth": short,
+        "depth_full": {k: v for k, v in full.items() if k != "relative_change"},
+        "timing_s": timings_s,
+    }
+
+
+def report_markdown(report: dict) -> str:
+    """report.md: the depth table in the paper's reprojection layout, ATE/ARE and the plots."""
+    t = report["tracking"]
+    lines = [
+        f"# {report['sequence']}: {report['mode']} ({report['cameras']})",
+        "",
+        f"Poses that rebuilt the DSIs: ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° "
+        f"({t['alignment']} alignment, {t['num_pairs']} poses).",
+        "",
+        "| Poses | Method | Pixels | Mean Err [m] | Median Err [m] | bad-pix [%] | #Points | Δ Mean "
+        "| Δ Median |",
+        "|:---|:---|:---|---:|---:|---:|---:|---:|---:|",
+    ]
+    names = {"mcemvs": "MC-EMVS" if report["cameras"] == "stereo" else "EMVS", "derdnet": "DERD-Net"}
+    change = report["depth"].get("relative_change", {})
+    for source in ("gt", "tracked"):
+        for method, by_f in report["depth"][source].items():
+            for f, m in by_f.items():
+                rel = change.get(source, {}).get(method, {}).get(f)
+                d_mean = f"{100 * rel['mae_m']:+.1f} %" if rel else "–"
+                d_median = f"{100 * rel['median_ae_m']:+.1f} %" if rel else "–"
+                lines.append(
+                    f"| {source} | {names[method]} | F_{f} | {m['mae_m']:.3f} | {m['median_ae_m']:.3f} | "
+                    f"{m['bad_pix_pct']:.2f} | {m['n_points']} | {d_mean} | {d_median} |"
+                )
+    lines += [
+        "",
+        "![trajectory](trajectory_top_view.png)",
+        "",
+        "![errors](trajectory_errors.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _weights(args: argparse.Namespace) -> ComparisonWeights:
+    if args.weights is None:
+        weights = default_weights()
+        if args.monocular and weights.single_monocular:
+            return ComparisonWeights(single=weights.single_monocular)
+        return ComparisonWeights(single=weights.single)
+    return ComparisonWeights.load(single=args.weights)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.map_poses is None:
+        raise ConfigError(
+            "--mode reprojection needs --map-poses FILE (a TUM trajectory of the left camera on the "
+            "sequence clock); tracking-based modes come with the tracker"
+        )
+    name = Path(args.sequence).name if Path(args.sequence).is_dir() else args.sequence
+    out = args.out or default_run_dir(Path("runs"), name)
+    require_new_output_dir(out)
+    weights = _weights(args)
+    map_poses = read_tum(args.map_poses)
+    seq = open_sequence(args.sequence, data_root=args.data_root, poses=args.poses)
+    cameras = "monocular" if args.monocular else "stereo"
+    alignment = args.alignment or ("sim3" if args.monocular else "se3")
+    time_range = None if args.time_range is None else tuple(round(t * 1e6) for t in args.time_range)
+    started = time.perf_counter()
+    depth = depth_by_pose_source(
+        seq,
+        {"gt": seq.trajectory, "tracked": map_poses},
+        weights,
+        config=ComparisonConfig(num_planes=args.num_planes, num_threads=args.threads, device=args.device),
+        cameras=cameras,
+        time_range_us=time_range,
+        max_windows=args.max_windows,
+        progress=sys.stderr.isatty(),
+    )
+    windows = depth.comparisons["tracked"].windows_us
+    errors = trajectory_errors(
+        map_poses, seq.trajectory, alignment=alignment, window_us=(windows[0], windows[-1])
+    )
+    timings = {"total": time.perf_counter() - started}
+    for source, comparison in depth.comparisons.items():
+        for stage, seconds in comparison.timings_s.items():
+            timings[f"{source}.{stage}"] = seconds
+    report = build_report(args, seq.name, depth, errors, timings)
+    with fresh_output_dir(out) as staging:
+        (staging / "config.json").write_text(json.dumps(vars(args), indent=2, default=str))
+        (staging / "trajectories").mkdir()
+        write_tum(staging / "trajectories" / "gt.tum", seq.trajectory)
+        write_tum(staging / "trajectories" / "map_poses.tum", map_poses)
+        (staging / "report.json").write_text(json.dumps(report, indent=2))
+        plot_top_view(seq.trajectory, errors, staging / "trajectory_top_view.png")
+        plot_errors_over_time(errors, staging / "trajectory_errors.png")
+        (staging / "report.md").write_text(report_markdown(report))
+    print(report_markdown(report).split("\n![")[0])
+    print(f"run folder: {out}/ (report.md, report.json, trajectories/, plots)")
+    return 0
+
+
+def _main(argv: list[str] | None) -> int:
+    return run(_parser().parse_args(argv))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(_main, argv)

@@ -1,0 +1,55 @@
+"""slam-run --mode reprojection end to end on a small synthetic street."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from test_depth_comparison import tiny_checkpoint
+
+from geometry.trajectory import Trajectory
+from sequences.dsec.sequence import open_dsec_sequence
+from sequences.tum import write_tum
+from slam.cli.run import main
+
+
+@pytest.fixture(scope="module")
+def inputs(small_street_root, tmp_path_factory):
+    torch.set_num_threads(1)
+    d = tmp_path_factory.mktemp("run_inputs")
+    gt = open_dsec_sequence(small_street_root).trajectory
+    poses = gt.T_world_body.copy()
+    poses[:, 0, 3] += 0.05 * np.sin(np.arange(len(poses)) / 7.0)  # 5 cm of wobble along x
+    write_tum(d / "estimate.tum", Trajectory(gt.t_us, poses))
+    tiny_checkpoint(d / "even.pth", 1, 0)
+    tiny_checkpoint(d / "odd.pth", 1, 1)
+    return d
+
+
+def test_reprojection_run_writes_the_report(small_street_root, inputs, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["--sequence", str(small_street_root), "--map-poses", str(inputs / "estimate.tum")]
+    args += ["--weights", str(inputs / "even.pth"), str(inputs / "odd.pth"), "--num-planes", "20"]
+    args += ["--max-windows", "2", "--threads", "1", "--out", str(out)]
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["tracking"]["alignment"] == "se3"
+    assert 0.005 < report["tracking"]["ate_rmse_m"] < 0.05  # the 5 cm wobble, partly absorbed by alignment
+    for source in ("gt", "tracked"):
+        for method in ("mcemvs", "derdnet"):
+            for f in ("orig", "denser"):
+                entry = report["depth"][source][method][f]
+                assert set(entry) == {"mae_m", "median_ae_m", "bad_pix_pct", "n_points"}
+    assert "relative_change" in report["depth"]
+    for name in ("report.md", "config.json", "trajectories/gt.tum", "trajectories/map_poses.tum",
+                 "trajectory_top_view.png", "trajectory_errors.png"):  # fmt: skip
+        assert (out / name).is_file(), name
+    assert "| tracked | MC-EMVS | F_orig |" in (out / "report.md").read_text()
+    assert "ATE RMSE" in capsys.readouterr().out
+
+
+def test_reprojection_without_map_poses_is_a_clear_error(small_street_root, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["--sequence", str(small_street_root), "--out", str(out)]) == 2
+    assert "--map-poses" in capsys.readouterr().err
+    assert not out.exists()
