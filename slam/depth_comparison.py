@@ -52,6 +52,7 @@ from mapping.derdnet import (
     selection_mask,
     thread_limit,
 )
+from mapping.derdnet.fast_forward import FastDerdNet
 from mapping.derdnet.inference import DEFAULT_BATCH_SIZE
 from mapping.derdnet.shipped import shipped_checkpoint_paths
 from sequences.registry import DSEC_DRIVES, MVSEC_SEQUENCES
@@ -385,13 +386,14 @@ def _raw_outputs(
     (the ensemble averages raw outputs before clipping, as the reference's AveragedNetwork).
     """
     outs = [np.empty((rows.size, net.outputs), np.float32) for net in nets]
+    fast = [FastDerdNet(net, device=device) for net in nets]  # same outputs as net(x) to 1e-5, faster
     with torch.inference_mode():
         for start in range(0, rows.size, batch_size):
             stop = start + batch_size
             x = torch.from_numpy(extract_sub_dsis(votes, rows[start:stop], cols[start:stop], radius)).to(
                 device
             )
-            for net, out in zip(nets, outs, strict=True):
+            for net, out in zip(fast, outs, strict=True):
                 out[start:stop] = net(x).cpu().numpy()
     return outs
 
