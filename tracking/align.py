@@ -1,0 +1,473 @@
+"""Inverse-compositional Lucas-Kanade on SE(3): align event images to a template, coarse to fine.
+
+The pose is ``T_cr`` (reference -> current camera). For keypoint q of a :class:`Template` the
+residual in a view v (left, optionally right) is
+
+    r_q = E_v(π_v(T_v_cur · T_cr · P_q)) - M(q)
+
+Residuals whose keypoint leaves its view (or falls behind it) are skipped, as in EVO, and the cost
+is their mean over the rest (``skip_outside=False``: counted with E = 0 instead).
+
+The Jacobian of the template warp ``M(π(exp(xi^) P_q))`` is precomputed once per template, so an
+iteration is one gather plus a 6x6 solve. Levenberg-Marquardt on the robust cost:
+
+    δ = (Σ w JᵀJ + λ diag)^-1 Σ w Jᵀ r,   T_cr <- T_cr · exp(-δ^)   (exact composition)
+
+and a step is accepted only if the robust cost drops. Iterations stop on a small step
+(‖δ_φ‖ < step_tol_rad and ‖δ_ρ‖ < step_tol_rel · median depth), a small relative cost decrease, or
+``max_iterations``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+from core.errors import ConfigError
+from geometry.camera import PinholeCamera
+from tracking.robust import RobustLoss, robust_loss
+from tracking.template import Template
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One coarse-to-fine stage: the event image's pyramid level, the blur σ [full-res px], iterations."""
+
+    level: int
+    sigma_px: float
+    max_iterations: int
+
+    def __post_init__(self) -> None:
+        if self.level < 0 or self.sigma_px <= 0 or self.max_iterations < 1:
+            raise ConfigError(f"stage needs level >= 0, sigma_px > 0 and max_iterations >= 1, got {self}")
+
+
+@dataclass(frozen=True)
+class AlignConfig:
+    """Parameters of the IC-LK / LM alignment.
+
+    Attributes:
+        stages: coarse to fine (default: σ 3 px at level 1, then 1.5 px and 1 px at full resolution).
+        robust: ``"huber"``, ``"tukey"`` or ``"none"``; ``robust_scale`` is its threshold (residual units).
+        residual_gate: residuals ``r >= gate`` (events where the template is empty) get weight 0 (EVO 0.95).
+        lambda_init, lambda_max: LM damping (relative to diag(H)); stop when a step fails at lambda_max.
+        step_tol_rad, step_tol_rel: convergence on the step (rotation [rad]; translation / median depth).
+        cost_tol: convergence on the relative decrease of the robust cost.
+        inlier_threshold: |r| below this counts a keypoint as an inlier (diagnostics only).
+        skip_outside: skip residuals outside their view, as EVO (default). False counts them with E = 0
+            (a sum over a fixed set), which pulls map parts that leave the view inwards: on the 10 s
+            synthetic street 4.0 vs 1.7 cm ATE.
+    """
+
+    stages: tuple[Stage, ...] = (Stage(1, 3.0, 25), Stage(0, 1.5, 25), Stage(0, 1.0, 15))
+    robust: RobustLoss = "huber"
+    robust_scale: float = 0.5
+    residual_gate: float | None = 0.95
+    lambda_init: float = 1e-4
+    lambda_max: float = 1e3
+    step_tol_rad: float = 1e-5
+    step_tol_rel: float = 1e-5
+    cost_tol: float = 1e-5
+    inlier_threshold: float = 0.3
+    skip_outside: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.stages:
+            raise ConfigError("AlignConfig needs at least one stage")
+        if self.robust not in ("huber", "tukey", "none"):
+            raise ConfigError(f"robust must be 'huber', 'tukey' or 'none', got {self.robust!r}")
+        if not self.robust_scale > 0:
+            raise ConfigError(f"robust_scale must be > 0, got {self.robust_scale}")
+
+
+@dataclass(frozen=True)
+class View:
+    """One camera's event image at one level.
+
+    Attributes:
+        image: (h, w) float32 event image E.
+        camera: the pinhole of that image (the level's intrinsics).
+        T_view_cur: (4, 4) pose of the tracked (current, left) camera in this view's frame.
+    """
+
+    image: np.ndarray
+    camera: PinholeCamera
+    T_view_cur: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+@dataclass
+class AlignResult:
+    """Outcome of :func:`align`.
+
+    Attributes:
+        T_cr: (4, 4) final reference -> current pose.
+        cost, initial_cost: mean robust cost per residual at the end / at the start of the last stage.
+        empty_cost: the mean robust cost of an empty event image (Σ ρ(-M_q)), the reference for ratios.
+        iterations: LM iterations over all stages (accepted and rejected).
+        num_residuals: residuals of the last stage (keypoints x views).
+        inliers: residuals with |r| < inlier_threshold among those inside their image.
+        visible: fraction of residuals whose keypoint projects inside its image.
+        overlap: Σ M·E / Σ M² over the last stage's keypoints (1 = the events explain the template).
+        correlation: Pearson correlation of M(q) and E at the warped keypoints (about 0 for events that
+            have nothing to do with the map, e.g. uniform noise, where the overlap can still be high).
+        hessian: (6, 6) weighted GN matrix at the end (for conditioning checks).
+        converged: the last stage stopped on a tolerance rather than on its iteration cap.
+        finite: every number stayed finite.
+    """
+
+    T_cr: np.ndarray
+    cost: float
+    initial_cost: float
+    empty_cost: float
+    iterations: int
+    num_residuals: int
+    inliers: int
+    visible: float
+    overlap: float
+    correlation: float
+    hessian: np.ndarray
+    converged: bool
+    finite: bool
+
+
+@numba.njit(cache=True)
+def _sample(points, R, t, fx, fy, cx, cy, image, values, inside):
+    h, w = image.shape
+    for i in range(points.shape[0]):
+        X = R[0, 0] * points[i, 0] + R[0, 1] * points[i, 1] + R[0, 2] * points[i, 2] + t[0]
+        Y = R[1, 0] * points[i, 0] + R[1, 1] * points[i, 1] + R[1, 2] * points[i, 2] + t[1]
+        Z = R[2, 0] * points[i, 0] + R[2, 1] * points[i, 1] + R[2, 2] * points[i, 2] + t[2]
+        values[i] = 0.0
+        inside[i] = False
+        if not Z > 1e-6:
+            continue
+        u = fx * X / Z + cx
+        v = fy * Y / Z + cy
+        if not (u >= 0.0 and v >= 0.0 and u <= w - 1 and v <= h - 1):
+            continue
+        inside[i] = True
+        x0 = min(int(np.floor(u)), w - 2) if w > 1 else 0
+        y0 = min(int(np.floor(v)), h - 2) if h > 1 else 0
+        ax = u - x0
+        ay = v - y0
+        x1 = min(x0 + 1, w - 1)
+        y1 = min(y0 + 1, h - 1)
+        values[i] = (1.0 - ay) * ((1.0 - ax) * image[y0, x0] + ax * image[y0, x1]) + ay * (
+            (1.0 - ax) * image[y1, x0] + ax * image[y1, x1]
+        )
+
+
+def sample_warped(
+    points: np.ndarray, T: np.ndarray, camera: PinholeCamera, image: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples (K,) of ``image`` at ``π(T · points)`` and whether each lies inside (K,) bool.
+
+    Points behind the camera or outside the image sample 0.
+    """
+    values = np.empty(len(points))
+    inside = np.empty(len(points), np.bool_)
+    if len(points):
+        _sample(
+            np.ascontiguousarray(points, np.float64),
+            np.ascontiguousarray(T[:3, :3]),
+            np.ascontiguousarray(T[:3, 3]),
+            camera.fx,
+            camera.fy,
+            camera.cx,
+            camera.cy,
+            np.ascontiguousarray(image, np.float32),
+            values,
+            inside,
+        )
+    return values, inside
+
+
+_ROBUST_CODE = {"none": 0, "huber": 1, "tukey": 2}
+
+
+@numba.njit(cache=True)
+def _evaluate_range(
+    i0, i1, points, M, J, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr, skip_outside, H, g, stats
+):
+    """Keypoints i0..i1: warp, sample, residual, robust loss and weight; add to H (upper), g, stats.
+
+    stats = [Σρ, #inside, #inliers, Σ M·E, Σ M², Σ M, Σ E, Σ E²].
+    """
+    h, w = image.shape
+    rho_gate = 0.0
+    if robust == 0:
+        rho_gate = 0.5 * gate * gate
+    elif robust == 1:
+        rho_gate = 0.5 * gate * gate if gate <= k else k * (gate - 0.5 * k)
+    else:
+        rho_gate = k * k / 6.0
+        if gate < k:
+            q = 1.0 - (gate / k) ** 2
+            rho_gate = k * k / 6.0 * (1.0 - q * q * q)
+    for i in range(i0, i1):
+        X = R[0, 0] * points[i, 0] + R[0, 1] * points[i, 1] + R[0, 2] * points[i, 2] + t[0]
+        Y = R[1, 0] * points[i, 0] + R[1, 1] * points[i, 1] + R[1, 2] * points[i, 2] + t[1]
+        Z = R[2, 0] * points[i, 0] + R[2, 1] * points[i, 1] + R[2, 2] * points[i, 2] + t[2]
+        e = 0.0
+        inside = False
+        if Z > 1e-6:
+            u = fx * X / Z + cx
+            v = fy * Y / Z + cy
+            if u >= 0.0 and v >= 0.0 and u <= w - 1 and v <= h - 1:
+                inside = True
+                x0 = min(int(np.floor(u)), max(w - 2, 0))
+                y0 = min(int(np.floor(v)), max(h - 2, 0))
+                x1 = min(x0 + 1, w - 1)
+                y1 = min(y0 + 1, h - 1)
+                ax = u - x0
+                ay = v - y0
+                e = (1.0 - ay) * ((1.0 - ax) * image[y0, x0] + ax * image[y0, x1]) + ay * (
+                    (1.0 - ax) * image[y1, x0] + ax * image[y1, x1]
+                )
+        if not inside and skip_outside:
+            continue  # outside the view: no information (zero-filling would pull keypoints inwards)
+        r = e - M[i]
+        a = abs(r)
+        if r >= gate:
+            rho = rho_gate
+            wt = 0.0
+        elif robust == 0:
+            rho = 0.5 * r * r
+            wt = 1.0
+        elif robust == 1:
+            if a <= k:
+                rho = 0.5 * r * r
+                wt = 1.0
+            else:
+                rho = k * (a - 0.5 * k)
+                wt = k / a
+        else:
+            if a <= k:
+                q = 1.0 - (r / k) ** 2
+                rho = k * k / 6.0 * (1.0 - q * q * q)
+                wt = q * q
+            else:
+                rho = k * k / 6.0
+                wt = 0.0
+        stats[0] += rho
+        if inside:
+            stats[1] += 1.0
+            if a < inlier_thr:
+                stats[2] += 1.0
+        stats[3] += M[i] * e
+        stats[4] += M[i] * M[i]
+        stats[5] += M[i]
+        stats[6] += e
+        stats[7] += e * e
+        if wt > 0.0:
+            for p in range(6):
+                jw = J[i, p] * wt
+                g[p] += jw * r
+                for q2 in range(p, 6):
+                    H[p, q2] += jw * J[i, q2]
+
+
+@numba.njit(cache=True)
+def _evaluate(
+    points, M, J, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr, skip_outside, H, g, stats
+):
+    """All keypoints; adds to H (6, 6), g (6,) and stats (8,) (views share them).
+
+    Serial on purpose: a prange version gained 15 % alone but thrashed against OpenCV's threads
+    inside the tracker (6x slower frames) on the 2 shared cores this was tuned on.
+    """
+    _evaluate_range(
+        0, points.shape[0], points, M, J, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr,
+        skip_outside, H, g, stats,
+    )  # fmt: skip
+    for p in range(6):
+        for q2 in range(p):
+            H[p, q2] = H[q2, p]
+
+
+@dataclass
+class _Eval:
+    cost: float
+    H: np.ndarray
+    g: np.ndarray
+    inside: int
+    inliers: int
+    me: float
+    mm: float
+    correlation: float
+
+
+class _Problem:
+    """Residuals of one stage: a template against one or more views."""
+
+    def __init__(self, template: Template, views: list[View], config: AlignConfig):
+        self.t = template
+        self.views = views
+        self.c = config
+        self.n = template.num_keypoints * len(views)
+        self.points = np.ascontiguousarray(template.points, np.float64)
+        self.M = np.ascontiguousarray(template.values, np.float64)
+        self.J = np.ascontiguousarray(template.jacobians, np.float64)
+        self.images = [np.ascontiguousarray(v.image, np.float32) for v in views]
+        self.gate = np.inf if config.residual_gate is None else float(config.residual_gate)
+        self.robust = _ROBUST_CODE[config.robust]
+
+    def evaluate(self, T_cr: np.ndarray) -> _Eval:
+        H = np.zeros((6, 6))
+        g = np.zeros(6)
+        stats = np.zeros(8)
+        for view, image in zip(self.views, self.images, strict=True):
+            T = view.T_view_cur @ T_cr
+            cam = view.camera
+            _evaluate(
+                self.points, self.M, self.J, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
+                cam.fx, cam.fy, cam.cx, cam.cy, image, self.robust, self.c.robust_scale, self.gate,
+                self.c.inlier_threshold, self.c.skip_outside, H, g, stats,
+            )  # fmt: skip
+        n = max(stats[1], 1.0) if self.c.skip_outside else max(self.n, 1)
+        m_mean, e_mean = stats[5] / n, stats[6] / n
+        cov = stats[3] / n - m_mean * e_mean
+        var = (stats[4] / n - m_mean**2) * (stats[7] / n - e_mean**2)
+        corr = cov / np.sqrt(var) if var > 1e-18 else 0.0
+        return _Eval(stats[0] / n, H, g, int(stats[1]), int(stats[2]), stats[3], stats[4], float(corr))
+
+    def empty_cost(self) -> float:
+        r = -np.tile(self.M, len(self.views))
+        gate = None if self.c.residual_gate is None else self.c.residual_gate
+        return float(np.mean(robust_loss(r, self.c.robust, self.c.robust_scale, gate))) if len(r) else 0.0
+
+
+def _prior_deviation(T: np.ndarray, prior: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    if prior is None:
+        return np.zeros(6)
+    return log_se3_fast(inverse_fast(prior[0]) @ T)
+
+
+def _prior_cost(d: np.ndarray, prior: tuple[np.ndarray, np.ndarray] | None) -> float:
+    return 0.0 if prior is None else 0.5 * float(d @ prior[1] @ d)
+
+
+def inverse_fast(T: np.ndarray) -> np.ndarray:
+    """Rigid inverse of one (4, 4) pose, unchecked."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -(T[:3, :3].T @ T[:3, 3])
+    return out
+
+
+def log_se3_fast(T: np.ndarray) -> np.ndarray:
+    """log of one (4, 4) pose away from rotations of π (the unchecked path of geometry.log_se3)."""
+    R = T[:3, :3]
+    c = min(1.0, max(-1.0, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
+    th = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    phi = 0.5 * w * (th / math.sin(th) if th > 1e-6 else 1.0 + th * th / 6.0)
+    W = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    if th > 1e-6:
+        k = (1.0 - th * math.sin(th) / (2.0 * (1.0 - math.cos(th)))) / (th * th)
+    else:
+        k = 1.0 / 12.0
+    V_inv = np.eye(3) - 0.5 * W + k * (W @ W)
+    return np.concatenate([V_inv @ T[:3, 3], phi])
+
+
+def exp_se3_fast(xi: np.ndarray) -> np.ndarray:
+    """exp of one twist (6,) = (rho, phi) as a (4, 4) pose; the unchecked scalar path of geometry.exp_se3."""
+    rho, phi = xi[:3], xi[3:]
+    th2 = float(phi @ phi)
+    W = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    W2 = W @ W
+    if th2 < 1e-12:
+        a, b, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
+    else:
+        th = math.sqrt(th2)
+        a, b, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2, (th - math.sin(th)) / (th2 * th)
+    T = np.eye(4)
+    T[:3, :3] += a * W + b * W2
+    T[:3, 3] = (np.eye(3) + b * W + c * W2) @ rho
+    return T
+
+
+def align(
+    templates: list[Template],
+    views_per_stage: list[list[View]],
+    T_cr_init: np.ndarray,
+    config: AlignConfig,
+    median_depth_m: float,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
+) -> AlignResult:
+    """Run the coarse-to-fine LM alignment.
+
+    Args:
+        templates: one template per stage (its σ matching the stage).
+        views_per_stage: the event image(s) of each stage (left first; more for stereo).
+        T_cr_init: (4, 4) initial reference -> current pose (the prediction).
+        median_depth_m: scales the translation tolerance.
+        prior: optional ``(T_cr_pred (4, 4), Λ (6, 6))``: adds ``½ dᵀ Λ d`` with
+            ``d = log(T_cr_pred^-1 T_cr)`` to the summed robust cost (a motion prior; Λ in cost units).
+    """
+    T = np.array(T_cr_init, dtype=np.float64)
+    iterations = 0
+    converged = False
+    finite = True
+    for template, views, stage in zip(templates, views_per_stage, config.stages, strict=True):
+        problem = _Problem(template, views, config)
+        cur = problem.evaluate(T)
+        d = _prior_deviation(T, prior)
+        total = cur.cost * problem.n + _prior_cost(d, prior)
+        initial_cost = cur.cost
+        lam = config.lambda_init
+        converged = False
+        for _ in range(stage.max_iterations):
+            iterations += 1
+            A = cur.H + lam * np.diag(np.diag(cur.H) + 1e-12)
+            b = cur.g
+            if prior is not None:  # linearised prior: T_pred exp(d) exp(-δ) ≈ T_pred exp(d - δ)
+                A = A + prior[1]
+                b = b + prior[1] @ d
+            try:
+                delta = np.linalg.solve(A, b)
+            except np.linalg.LinAlgError:
+                finite = False
+                break
+            if not np.all(np.isfinite(delta)):
+                finite = False
+                break
+            T_new = T @ exp_se3_fast(-delta)
+            new = problem.evaluate(T_new)
+            d_new = _prior_deviation(T_new, prior)
+            total_new = new.cost * problem.n + _prior_cost(d_new, prior)
+            if total_new < total:
+                small_step = (
+                    np.linalg.norm(delta[3:]) < config.step_tol_rad
+                    and np.linalg.norm(delta[:3]) < config.step_tol_rel * median_depth_m
+                )
+                small_decrease = (total - total_new) < config.cost_tol * total
+                T, cur, d, total = T_new, new, d_new, total_new
+                lam = max(lam / 3.0, 1e-9)
+                if small_step or small_decrease:
+                    converged = True
+                    break
+            else:
+                lam *= 5.0
+                if lam > config.lambda_max:
+                    converged = True  # no descent direction left: a (local) minimum
+                    break
+    return AlignResult(
+        T_cr=T,
+        cost=cur.cost,
+        initial_cost=initial_cost,
+        empty_cost=problem.empty_cost(),
+        iterations=iterations,
+        num_residuals=problem.n,
+        inliers=cur.inliers,
+        visible=cur.inside / max(problem.n, 1),
+        overlap=cur.me / max(cur.mm, 1e-12),
+        correlation=cur.correlation,
+        hessian=cur.H,
+        converged=converged,
+        finite=finite and bool(np.all(np.isfinite(T))),
+    )

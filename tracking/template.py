@@ -1,0 +1,181 @@
+"""The reference template: the local map rendered into a reference view, with IC-LK keypoints.
+
+For a reference pose ``T_world_ref`` and a pinhole ``camera``:
+
+* every map point in front of the camera (z > z_min) is projected; the occupancy ``O`` gets its
+  bilinear votes clamped at 1 (exactly like the event image; EVO: 1 at the rounded pixel), and a
+  z-buffer at the rounded pixel keeps the nearest depth;
+* ``M = norm(G_σ * O)`` (``tracking.event_image.blur_normalised``); each template pixel takes the
+  depth of its nearest occupied pixel (EVO uses the blurred mean ``G_σ * (O Z) / G_σ * O``, which
+  mixes foreground and background depths around occlusion edges and biases the pose under parallax);
+* keypoints are pixels with ``M >= min_template``, a non-zero gradient and at least 2σ + 1 px from the
+  canvas border (where the zero-padded blur fakes edges); each gets its 3D point
+  ``P_q = D(q) K^-1 [x, y, 1]`` and its inverse-compositional Jacobian (1 x 6, ``xi = (rho, phi)``)
+
+  ``J_q = ∇M(q)ᵀ · [[fx/z, 0, -fx X/z²], [0, fy/z, -fy Y/z²]] · [I₃ | -[P_q]×]``,
+
+  the derivative of ``M(π(exp(xi^) P_q))`` at xi = 0. ``∇M`` is the true derivative (central
+  differences), not EVO's 8x Sobel, so steps need no hidden damping.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+
+from geometry.camera import PinholeCamera
+from geometry.se3 import inverse, transform_points
+from tracking.event_image import blur_normalised, splat_bilinear
+
+
+@dataclass(frozen=True, eq=False)
+class Template:
+    """A rendered template at one blur σ and its keypoints.
+
+    Attributes:
+        sigma_px: blur σ [px of the reference camera].
+        M: (H, W) float32 template in [0, 1].
+        depth: (H, W) float32 depth of the nearest map pixel [m], NaN where the template is empty.
+        points: (K, 3) float64 keypoint 3D points in the reference frame [m].
+        values: (K,) float64 template values M(q).
+        jacobians: (K, 6) float64 ∂M(π(exp(xi) P_q))/∂xi at 0 [1/m for rho, 1/rad for phi].
+        pixels: (K, 2) float64 keypoint pixels (u, v).
+    """
+
+    sigma_px: float
+    M: np.ndarray
+    depth: np.ndarray
+    points: np.ndarray
+    values: np.ndarray
+    jacobians: np.ndarray
+    pixels: np.ndarray
+
+    @property
+    def num_keypoints(self) -> int:
+        return len(self.values)
+
+    def hessian(self) -> np.ndarray:
+        """(6, 6) unweighted Gauss-Newton matrix Σ J_qᵀ J_q."""
+        return self.jacobians.T @ self.jacobians
+
+
+@numba.njit(cache=True)
+def _zbuffer(u: np.ndarray, v: np.ndarray, z: np.ndarray, occ: np.ndarray, zbuf: np.ndarray) -> None:
+    for i in range(u.shape[0]):
+        if occ[v[i], u[i]] == 0.0 or z[i] < zbuf[v[i], u[i]]:
+            zbuf[v[i], u[i]] = z[i]
+        occ[v[i], u[i]] = 1.0
+
+
+def render_occupancy(
+    points_ref: np.ndarray, camera: PinholeCamera, z_min_m: float = 0.1, bilinear: bool = True
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Occupancy (H, W) float32 in [0, 1] and nearest depth (H, W) float32 [m] (0 where no point rounds to).
+
+    Args:
+        points_ref: (N, 3) map points in the reference frame [m].
+        camera: the reference pinhole.
+        z_min_m: points with z <= z_min_m are dropped (EVO has no such test, a bug).
+        bilinear: occupancy from bilinear votes clamped at 1, exactly like the event image (sub-pixel
+            accurate, so the cost is smooth in the reference pose); False: EVO's binary occupancy of
+            the rounded pixels. The depth z-buffer always uses the rounded pixels.
+
+    Returns:
+        occupancy, depth and the number of map points that landed in the image.
+    """
+    h, w = camera.shape_hw
+    occ = np.zeros((h, w), np.float32)
+    zbuf = np.zeros((h, w), np.float32)
+    if len(points_ref) == 0:
+        return occ, zbuf, 0
+    p = np.asarray(points_ref, np.float64)
+    front = p[:, 2] > z_min_m
+    p = p[front]
+    u = np.rint(camera.fx * p[:, 0] / p[:, 2] + camera.cx)
+    v = np.rint(camera.fy * p[:, 1] / p[:, 2] + camera.cy)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
+    _zbuffer(ui, vi, p[inside, 2].astype(np.float32), occ, zbuf)
+    if bilinear:
+        uv = np.stack(
+            [camera.fx * p[:, 0] / p[:, 2] + camera.cx, camera.fy * p[:, 1] / p[:, 2] + camera.cy], 1
+        )
+        occ = splat_bilinear(uv.astype(np.float32), (h, w), clamp=1.0)
+    return occ, zbuf, int(np.count_nonzero(inside))
+
+
+def nearest_depth(zbuffer: np.ndarray) -> np.ndarray:
+    """(H, W) float32: every pixel gets the depth of its nearest z-buffer pixel (> 0), NaN if none."""
+    if not (zbuffer > 0).any():
+        return np.full(zbuffer.shape, np.nan, np.float32)
+    _, (iy, ix) = distance_transform_edt(zbuffer <= 0, return_indices=True)
+    return zbuffer[iy, ix].astype(np.float32)
+
+
+def keypoint_jacobians(points: np.ndarray, grad: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    """IC Jacobians (K, 6) of keypoints with 3D points (K, 3) [m] and template gradients (K, 2) [1/px]."""
+    X, Y, Z = points[:, 0], points[:, 1], points[:, 2]
+    iz = 1.0 / Z
+    gx = grad[:, 0] * camera.fx
+    gy = grad[:, 1] * camera.fy
+    # a = ∇M · dπ/dP (K, 3)
+    a0 = gx * iz
+    a1 = gy * iz
+    a2 = -(gx * X + gy * Y) * iz * iz
+    J = np.empty((len(points), 6))
+    J[:, 0], J[:, 1], J[:, 2] = a0, a1, a2
+    # a · (-[P]×) = (P × a)ᵀ... written out: -[P]× φ = φ × P, so a·(φ × P) = φ·(P × a)
+    J[:, 3] = Y * a2 - Z * a1
+    J[:, 4] = Z * a0 - X * a2
+    J[:, 5] = X * a1 - Y * a0
+    return J
+
+
+def build_template(
+    points_ref: np.ndarray,
+    camera: PinholeCamera,
+    sigma_px: float,
+    *,
+    min_template: float = 0.01,
+    max_keypoints: int | None = None,
+    z_min_m: float = 0.1,
+    seed: int = 0,
+    occupancy: tuple[np.ndarray, np.ndarray] | None = None,
+    depth: np.ndarray | None = None,
+) -> Template:
+    """Render the template of map points ``points_ref`` (N, 3) [m, reference frame] at blur ``sigma_px``.
+
+    Args:
+        camera: the reference pinhole.
+        min_template: keypoints need ``M >= min_template`` (EVO: 0.01).
+        max_keypoints: keep at most this many keypoints (a fixed-seed random subset); None keeps all.
+        occupancy: a precomputed ``(occupancy, depth)`` from :func:`render_occupancy` (reused across σ).
+        depth: a precomputed :func:`nearest_depth` of that z-buffer (reused across σ).
+    """
+    occ, zbuf = occupancy if occupancy is not None else render_occupancy(points_ref, camera, z_min_m)[:2]
+    M = blur_normalised(occ, sigma_px)
+    filled = M > 0
+    depth = nearest_depth(zbuf) if depth is None else depth
+    gy, gx = np.gradient(M.astype(np.float64))
+    sel = (M >= min_template) & filled & ((gx != 0) | (gy != 0))
+    # The blur pads with zeros: map edges cut by the canvas border would look like edges there.
+    b = int(np.ceil(2.0 * sigma_px)) + 1
+    sel[:b] = sel[-b:] = False
+    sel[:, :b] = sel[:, -b:] = False
+    v, u = np.nonzero(sel)
+    if max_keypoints is not None and len(u) > max_keypoints:
+        pick = np.sort(np.random.default_rng(seed).choice(len(u), max_keypoints, replace=False))
+        v, u = v[pick], u[pick]
+    pixels = np.stack([u, v], axis=1).astype(np.float64)
+    points = camera.backproject(pixels, depth[v, u].astype(np.float64))
+    grad = np.stack([gx[v, u], gy[v, u]], axis=1)
+    J = keypoint_jacobians(points, grad, camera)
+    return Template(float(sigma_px), M, depth, points, M[v, u].astype(np.float64), J, pixels)
+
+
+def points_in_reference(points_world: np.ndarray, T_world_ref: np.ndarray) -> np.ndarray:
+    """Map points (N, 3) [m] moved from the world into the reference frame."""
+    return transform_points(inverse(T_world_ref), np.asarray(points_world, np.float64))
