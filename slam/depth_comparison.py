@@ -156,20 +156,28 @@ class ComparisonWeights:
 def default_weights() -> ComparisonWeights:
     """The weights shipped with the toolkit (trained on the synthetic street drives, D = 100, 4-50 m).
 
+    The stereo single-pixel ensemble is required; multi-pixel and monocular ones are used when installed.
+
     Raises:
-        ConfigError: when they are not installed, naming the flags that pass weights explicitly.
+        ConfigError: when no stereo weights are installed, naming the flags that pass weights explicitly.
     """
+
+    def optional(kind: str) -> list[Path] | None:
+        try:
+            return shipped_checkpoint_paths(kind)
+        except ConfigError:
+            return None
+
     try:
-        return ComparisonWeights.load(
-            single=shipped_checkpoint_paths("stereo"),
-            multi=shipped_checkpoint_paths("multipixel"),
-            single_monocular=shipped_checkpoint_paths("monocular"),
-        )
+        single = shipped_checkpoint_paths("stereo")
     except ConfigError as exc:
         raise ConfigError(
             f"{exc}. Pass --weights-single EVEN ODD and/or --weights-multi EVEN ODD (any compatible "
             "checkpoints, e.g. the official DERD-Net ones), optionally --weights-single-mono EVEN ODD"
         ) from None
+    return ComparisonWeights.load(
+        single=single, multi=optional("multipixel") or (), single_monocular=optional("monocular")
+    )
 
 
 @dataclass(frozen=True)

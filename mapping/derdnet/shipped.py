@@ -47,11 +47,13 @@ def shipped_checkpoint_paths(kind: WeightKind) -> list[Path]:
     return paths
 
 
-def install_from_runs(runs_root: Path, destination: Path | None = None) -> list[Path]:
+def install_from_runs(
+    runs_root: Path, destination: Path | None = None, kinds: tuple[WeightKind, ...] = KINDS
+) -> list[Path]:
     """Copy trained ensembles ``runs_root/<kind>/{even,odd}_model.pth`` as state-dict-only weights."""
     destination = destination or weights_folder()
     written = []
-    for kind in KINDS:
+    for kind in kinds:
         for member in MEMBERS:
             source = runs_root / kind / f"{member}_model.pth"
             if not source.is_file():
@@ -66,8 +68,9 @@ def install_from_runs(runs_root: Path, destination: Path | None = None) -> list[
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="install trained ensembles as the shipped weights")
     parser.add_argument("runs_root", type=Path, help="folder holding stereo/, monocular/, multipixel/")
+    parser.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS), help="ensembles to install")
     args = parser.parse_args(argv)
-    for path in install_from_runs(args.runs_root):
+    for path in install_from_runs(args.runs_root, kinds=tuple(args.kinds)):
         meta = json.loads(sidecar_path(path).read_text())
         size_kib = path.stat().st_size / 1024
         print(f"{path} ({size_kib:.0f} KiB, D={meta.get('num_planes')}, outputs={meta.get('outputs')})")

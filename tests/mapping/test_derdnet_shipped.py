@@ -41,3 +41,13 @@ def test_missing_weights_are_a_config_error(tmp_path, monkeypatch):
         shipped.shipped_checkpoint_paths("stereo")
     with pytest.raises(ConfigError, match="stereo, monocular, multipixel"):
         shipped.shipped_checkpoint_paths("fisheye")
+
+
+def test_the_installed_stereo_weights_load_and_describe_their_training():
+    even, odd = shipped.shipped_checkpoint_paths("stereo")
+    for path in (even, odd):
+        checkpoint = load_checkpoint(path)
+        meta = checkpoint.metadata
+        assert (meta.num_planes, meta.zmin_m, meta.zmax_m, meta.outputs) == (100, 4.0, 50.0, 1)
+        assert "synthetic_street_train1" in meta.trained_on
+        assert set(torch.load(path, map_location="cpu", weights_only=True)) == {"model_state_dict"}
