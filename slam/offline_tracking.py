@@ -5,12 +5,14 @@ Map sources:
 
 * ``"gt"``: ground-truth depth at the sequence's depth-GT times, kept only at pixels where events of a
   short window around the keyframe time fall (the edges the events see);
-* ``"argmax"``: the MC-EMVS argmax depth of the protocol's DSI windows on GT poses (the foundation).
+* ``"argmax"``: the MC-EMVS argmax depth of the protocol's DSI windows on GT poses (the foundation);
+* ``"derdnet"``: DERD-Net depth of the same DSIs at the selected pixels (the paper's experiment).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence as SequenceOf
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -21,7 +23,8 @@ from evaluation.trajectory_metrics import TrajectoryErrors, trajectory_errors
 from geometry.camera import PinholeCamera, UndistortionTable
 from geometry.se3 import exp_se3, inverse, log_se3, transform_points
 from geometry.trajectory import Trajectory
-from mapping import SemiDenseDepth, argmax_depth
+from mapping import SemiDenseDepth, argmax_depth, pixel_filter
+from mapping.derdnet import DerdNetCheckpoint, predict_depth, selection_mask
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
 from slam.window_dsi import DsiConfig, WindowDsiBuilder
@@ -89,7 +92,9 @@ class OfflineTrackingConfig:
     """Offline tracking parameters.
 
     Attributes:
-        map_source: ``"gt"`` (GT depth at event pixels) or ``"argmax"`` (MC-EMVS argmax depth of DSIs).
+        map_source: ``"gt"`` (GT depth at event pixels), ``"argmax"`` (MC-EMVS argmax depth of DSIs) or
+            ``"derdnet"`` (DERD-Net depth of DSIs; pass the ensemble to :func:`run_offline_tracking`).
+        pixel_filter: pixel selection of ``derdnet`` maps (``"orig"`` or ``"denser"``).
         max_keyframes: keyframes in the local map.
         radius_m: radius outlier removal radius of each keyframe cloud (``argmax`` maps only: GT depth
             has no outliers, and a fixed radius would strip the sparse far points).
@@ -105,7 +110,8 @@ class OfflineTrackingConfig:
         dsi: DSI parameters for ``argmax`` (monocular DSIs are cheaper; default stereo as the paper).
     """
 
-    map_source: Literal["gt", "argmax"] = "gt"
+    map_source: Literal["gt", "argmax", "derdnet"] = "gt"
+    pixel_filter: Literal["orig", "denser"] = "orig"
     max_keyframes: int = 2
     radius_m: float = 0.3
     tracker: TrackerConfig | None = None
@@ -117,8 +123,8 @@ class OfflineTrackingConfig:
     dsi: DsiConfig = field(default_factory=DsiConfig)
 
     def __post_init__(self) -> None:
-        if self.map_source not in ("gt", "argmax"):
-            raise ConfigError(f"map_source must be 'gt' or 'argmax', got {self.map_source!r}")
+        if self.map_source not in ("gt", "argmax", "derdnet"):
+            raise ConfigError(f"map_source must be 'gt', 'argmax' or 'derdnet', got {self.map_source!r}")
 
 
 @dataclass
@@ -164,9 +170,13 @@ class OfflineTrackingResult:
 
 
 def run_offline_tracking(
-    sequence: Sequence, config: OfflineTrackingConfig | None = None
+    sequence: Sequence,
+    config: OfflineTrackingConfig | None = None,
+    derdnet: SequenceOf[DerdNetCheckpoint] = (),
 ) -> OfflineTrackingResult:
     """Track the left camera through the sequence against keyframe maps built on GT poses.
+
+    ``derdnet`` is the ensemble whose depth builds the maps when ``config.map_source == "derdnet"``.
 
     The tracker starts at the GT pose and velocity (over the next 10 ms) of the first keyframe, as
     ES-PTAM bootstraps from GT; every keyframe is added to the local map when the tracked time
@@ -188,6 +198,8 @@ def run_offline_tracking(
     t0 = s0 if config.t0_us is None else max(s0, config.t0_us)
     t1 = s1 if config.t1_us is None else min(s1, config.t1_us)
     builder = None
+    if config.map_source == "derdnet" and not derdnet:
+        raise ConfigError("map_source='derdnet' needs the DERD-Net ensemble (derdnet=...)")
     if config.map_source == "gt":
         if sequence.depth_gt is None:
             raise InputError(f"sequence {sequence.name!r} has no ground-truth depth; use map_source='argmax'")
@@ -212,9 +224,12 @@ def run_offline_tracking(
         start = time.perf_counter()
         if builder is None:
             kf = gt_depth_keyframe(sequence, t_key, config.gt_mask_half_window_us, table=left_table)
+        elif config.map_source == "argmax":
+            kf = Keyframe(t_key, argmax_depth(builder.build(t_key).fused))
         else:
-            d = argmax_depth(builder.build(t_key).fused)
-            kf = Keyframe(t_key, d)
+            fused = builder.build(t_key).fused
+            mask = selection_mask(fused.votes, pixel_filter(config.pixel_filter, sequence.dataset))
+            kf = Keyframe(t_key, predict_depth(fused, mask, list(derdnet)))
         local_map.add_keyframe(kf)
         tracker.set_map(local_map.points)
         if config.relocalize and results and not results[-1].ok and results[-1].reason != "too_few_events":

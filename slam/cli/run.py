@@ -1,13 +1,16 @@
 """``slam-run``: the toolkit's main job on a sequence, with a run folder and reports.
 
-    slam-run --sequence synthetic_street --mode reprojection --map-poses estimate.tum
-    slam-run --sequence zurich_city_04a --data-root /data/dsec --poses pose.bag --mode reprojection \\
+    slam-run --sequence synthetic_street                      # reprojection (the default mode)
+    slam-run --sequence synthetic_street --mode offline
+    slam-run --sequence zurich_city_04a --data-root /data/dsec --poses pose.bag \\
         --map-poses es-ptam/zurich_city_04_a/stamped_traj_estimate.txt
 
-``reprojection`` builds the sequence's DSIs with the ground-truth poses and again with the poses of
-``--map-poses`` (any TUM file of the left camera on the sequence clock, e.g. a tracker's estimate),
-predicts depth with MC-EMVS argmax and DERD-Net on both, and reports the depth metrics against GT,
-their relative change, and ATE / ARE of those poses (the paper's noisy-pose rows).
+``offline`` (the paper's downstream tracking): keyframe maps from DERD-Net depth (or ``--map-source``
+argmax / gt) of DSIs on ground-truth poses, the left camera tracked through the range against them,
+ATE / ARE against GT. ``reprojection`` (the paper's "Reprojection" rows): ``offline``, then the DSIs
+rebuilt with the tracked poses and depth measured again (MC-EMVS argmax and DERD-Net), with the
+relative change against the GT-pose run; ``--map-poses FILE`` takes the poses from any TUM file of
+the left camera on the sequence clock instead of tracking (e.g. ES-PTAM's estimate).
 
 The run folder (default ``runs/<sequence>/<time>/``, never an existing one) holds ``config.json``,
 ``trajectories/{gt,map_poses}.tum``, ``report.json`` (schema in :func:`build_report`), ``report.md``
@@ -22,15 +25,20 @@ import sys
 import time
 from pathlib import Path
 
-from core.errors import ConfigError
+import numpy as np
+
+from core.errors import ConfigError, SlamError
 from evaluation.depth_metrics import DepthMetrics
 from evaluation.trajectory_metrics import TrajectoryErrors, trajectory_errors
 from evaluation.trajectory_plots import plot_errors_over_time, plot_top_view
+from geometry.trajectory import Trajectory
 from sequences.registry import DEFAULT_SEQUENCE, open_sequence
 from sequences.tum import read_tum, write_tum
 from slam.cli.common import default_run_dir, fresh_output_dir, require_new_output_dir, run_cli
 from slam.depth_comparison import ComparisonConfig, ComparisonWeights, default_weights
+from slam.offline_tracking import OfflineTrackingConfig, OfflineTrackingResult, run_offline_tracking
 from slam.reprojection import REPORT_FIELDS, PoseSourceDepth, depth_by_pose_source
+from slam.window_dsi import DsiConfig
 
 REPORT_VERSION = 1
 
@@ -52,7 +60,18 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--poses", type=Path, help="ground-truth poses: LiDAR-IMU odometry bag or TUM file (DSEC)"
     )
-    parser.add_argument("--mode", choices=["reprojection"], default="reprojection", help="what to run")
+    parser.add_argument(
+        "--mode", choices=["offline", "reprojection"], default="reprojection", help="what to run"
+    )
+    parser.add_argument(
+        "--map-source",
+        choices=["derdnet", "argmax", "gt"],
+        default="derdnet",
+        help="depth of the keyframe maps",
+    )
+    parser.add_argument(
+        "--filter", choices=["orig", "denser"], default="orig", help="pixel filter of the maps"
+    )
     parser.add_argument(
         "--map-poses", type=Path, help="TUM file whose poses rebuild the DSIs (left camera, sequence clock)"
     )
@@ -77,6 +96,79 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=int, default=None, help="numba / torch threads (default: all)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (DERD-Net)")
     return parser
+
+
+def track_offline(
+    seq, args: argparse.Namespace, weights: ComparisonWeights, time_range
+) -> OfflineTrackingResult:
+    """The offline experiment: maps on GT poses, the left camera tracked against them."""
+    config = OfflineTrackingConfig(
+        map_source=args.map_source,
+        pixel_filter=args.filter,
+        t0_us=None if time_range is None else time_range[0],
+        t1_us=None if time_range is None else time_range[1],
+        dsi=DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
+    )
+    return run_offline_tracking(seq, config, derdnet=weights.single)
+
+
+def tracked_trajectory(tracking: OfflineTrackingResult) -> Trajectory:
+    """The tracker's OK poses as a trajectory (LOST frames are left out)."""
+    ok = [r for r in tracking.results if r.ok]
+    if len(ok) < 2:
+        raise SlamError(
+            f"the tracker lost the camera in {tracking.num_lost} of {len(tracking.results)} frames"
+        )
+    return Trajectory(np.array([r.t_us for r in ok], np.int64), np.stack([r.T_world_cam for r in ok]))
+
+
+def _tracking_summary(tracking: OfflineTrackingResult | None) -> dict:
+    if tracking is None:
+        return {}
+    return {
+        "frames": len(tracking.results),
+        "lost": tracking.num_lost,
+        "relocalizations": tracking.relocalizations,
+        "realtime_factor": tracking.realtime_factor,
+        "tracking_s": tracking.tracking_s,
+        "mapping_s": tracking.mapping_s,
+    }
+
+
+def _finish_offline(args, seq, out, tracking, estimate, alignment, started) -> int:
+    errors = trajectory_errors(estimate, seq.trajectory, alignment=alignment)
+    report = {
+        "version": REPORT_VERSION,
+        "sequence": seq.name,
+        "mode": "offline",
+        "cameras": "monocular" if args.monocular else "stereo",
+        "map_source": args.map_source,
+        "tracking": {**errors.to_dict(), **_tracking_summary(tracking)},
+        "timing_s": {
+            "total": time.perf_counter() - started,
+            "tracking": tracking.tracking_s,
+            "mapping": tracking.mapping_s,
+        },
+    }
+    t = report["tracking"]
+    text = (
+        f"# {seq.name}: offline tracking ({report['cameras']}, {args.map_source} maps)\n\n"
+        f"ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° ({t['alignment']} alignment, "
+        f"{t['num_pairs']} poses); {t['lost']} of {t['frames']} frames LOST; real-time factor "
+        f"{t['realtime_factor']:.2f}.\n\n![trajectory](trajectory_top_view.png)\n\n![errors](trajectory_errors.png)\n"
+    )
+    with fresh_output_dir(out) as staging:
+        (staging / "config.json").write_text(json.dumps(vars(args), indent=2, default=str))
+        (staging / "trajectories").mkdir()
+        write_tum(staging / "trajectories" / "gt.tum", seq.trajectory)
+        write_tum(staging / "trajectories" / "estimate.tum", estimate)
+        (staging / "report.json").write_text(json.dumps(report, indent=2))
+        plot_top_view(seq.trajectory, errors, staging / "trajectory_top_view.png")
+        plot_errors_over_time(errors, staging / "trajectory_errors.png")
+        (staging / "report.md").write_text(text)
+    print(text.split("\n\n![")[0])
+    print(f"run folder: {out}/ (report.md, report.json, trajectories/, plots)")
+    return 0
 
 
 def _metrics_subset(m: DepthMetrics) -> dict:
@@ -167,21 +259,25 @@ def _weights(args: argparse.Namespace) -> ComparisonWeights:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.map_poses is None:
-        raise ConfigError(
-            "--mode reprojection needs --map-poses FILE (a TUM trajectory of the left camera on the "
-            "sequence clock); tracking-based modes come with the tracker"
-        )
+    if args.mode == "offline" and args.map_poses is not None:
+        raise ConfigError("--map-poses belongs to --mode reprojection; offline mode tracks the poses itself")
     name = Path(args.sequence).name if Path(args.sequence).is_dir() else args.sequence
     out = args.out or default_run_dir(Path("runs"), name)
     require_new_output_dir(out)
     weights = _weights(args)
-    map_poses = read_tum(args.map_poses)
     seq = open_sequence(args.sequence, data_root=args.data_root, poses=args.poses)
     cameras = "monocular" if args.monocular else "stereo"
     alignment = args.alignment or ("sim3" if args.monocular else "se3")
     time_range = None if args.time_range is None else tuple(round(t * 1e6) for t in args.time_range)
     started = time.perf_counter()
+    tracking = None
+    if args.map_poses is not None:
+        map_poses = read_tum(args.map_poses)
+    else:
+        tracking = track_offline(seq, args, weights, time_range)
+        map_poses = tracked_trajectory(tracking)
+    if args.mode == "offline":
+        return _finish_offline(args, seq, out, tracking, map_poses, alignment, started)
     depth = depth_by_pose_source(
         seq,
         {"gt": seq.trajectory, "tracked": map_poses},
@@ -201,11 +297,16 @@ def run(args: argparse.Namespace) -> int:
         for stage, seconds in comparison.timings_s.items():
             timings[f"{source}.{stage}"] = seconds
     report = build_report(args, seq.name, depth, errors, timings)
+    report["tracking"].update(_tracking_summary(tracking))
+    if tracking is not None:
+        report["timing_s"].update({"tracking": tracking.tracking_s, "mapping": tracking.mapping_s})
     with fresh_output_dir(out) as staging:
         (staging / "config.json").write_text(json.dumps(vars(args), indent=2, default=str))
         (staging / "trajectories").mkdir()
         write_tum(staging / "trajectories" / "gt.tum", seq.trajectory)
-        write_tum(staging / "trajectories" / "map_poses.tum", map_poses)
+        write_tum(
+            staging / "trajectories" / ("map_poses.tum" if tracking is None else "estimate.tum"), map_poses
+        )
         (staging / "report.json").write_text(json.dumps(report, indent=2))
         plot_top_view(seq.trajectory, errors, staging / "trajectory_top_view.png")
         plot_errors_over_time(errors, staging / "trajectory_errors.png")

@@ -26,3 +26,16 @@ def full_street_root(tmp_path_factory):
     return generate_synthetic_sequence(
         FULL_STREET, tmp_path_factory.mktemp("sequences") / "full_street", progress=False
     )
+
+
+# Long enough (1 s) for DSI windows after the tracker's first keyframe.
+SMALL_STREET_LONG = SyntheticSequenceSpec(
+    "street", "dsec_zurich_city_04", "dsec", 1.0, seed=1, resolution_scale=0.3, gt_max_depth_m=100.0
+)
+
+
+@pytest.fixture(scope="session")
+def small_street_long_root(tmp_path_factory):
+    return generate_synthetic_sequence(
+        SMALL_STREET_LONG, tmp_path_factory.mktemp("sequences") / "small_street_long", progress=False
+    )

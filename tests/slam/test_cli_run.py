@@ -48,8 +48,39 @@ def test_reprojection_run_writes_the_report(small_street_root, inputs, tmp_path,
     assert "ATE RMSE" in capsys.readouterr().out
 
 
-def test_reprojection_without_map_poses_is_a_clear_error(small_street_root, tmp_path, capsys):
+def test_offline_mode_refuses_map_poses(small_street_root, inputs, tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["--sequence", str(small_street_root), "--out", str(out)]) == 2
+    args = [
+        "--sequence",
+        str(small_street_root),
+        "--mode",
+        "offline",
+        "--map-poses",
+        str(inputs / "estimate.tum"),
+    ]
+    assert main([*args, "--out", str(out)]) == 2
     assert "--map-poses" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_offline_tracking_run_on_argmax_maps(small_street_root, tmp_path, capsys):
+    out = tmp_path / "offline"
+    args = ["--sequence", str(small_street_root), "--mode", "offline", "--map-source", "argmax"]
+    assert main([*args, "--threads", "1", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    t = report["tracking"]
+    assert t["frames"] >= 3 and t["lost"] < t["frames"]
+    assert t["ate_rmse_m"] < 0.2  # tracked from the GT start against maps on GT poses
+    assert (out / "trajectories" / "estimate.tum").is_file()
+    assert "offline tracking" in (out / "report.md").read_text()
+
+
+def test_reprojection_with_tracked_poses(small_street_long_root, tmp_path):
+    out = tmp_path / "reprojection"
+    args = ["--sequence", str(small_street_long_root), "--map-source", "argmax", "--threads", "1"]
+    args += ["--max-windows", "2", "--out", str(out)]
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["mode"] == "reprojection" and "frames" in report["tracking"]
+    assert set(report["depth"]) == {"gt", "tracked", "relative_change"}
+    assert report["depth"]["tracked"]["derdnet"]["orig"]["n_points"] > 0
