@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
+from tqdm import tqdm
 
 from core.errors import ConfigError, InputError
 from evaluation.trajectory_metrics import TrajectoryErrors, trajectory_errors
@@ -173,6 +174,7 @@ def run_offline_tracking(
     sequence: Sequence,
     config: OfflineTrackingConfig | None = None,
     derdnet: SequenceOf[DerdNetCheckpoint] = (),
+    progress: bool = False,
 ) -> OfflineTrackingResult:
     """Track the left camera through the sequence against keyframe maps built on GT poses.
 
@@ -220,7 +222,13 @@ def run_offline_tracking(
     if msg:
         raise InputError(f"the first GT pose is unusable: {msg}")
     ends = [*key_times[1:].tolist(), t1]
-    for t_key, t_end in zip(key_times.tolist(), ends, strict=True):
+    keyframes = tqdm(
+        list(zip(key_times.tolist(), ends, strict=True)),
+        desc="mapping + tracking",
+        unit="keyframe",
+        disable=not progress,
+    )
+    for t_key, t_end in keyframes:
         start = time.perf_counter()
         if builder is None:
             kf = gt_depth_keyframe(sequence, t_key, config.gt_mask_half_window_us, table=left_table)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -109,7 +108,7 @@ def track_offline(
         t1_us=None if time_range is None else time_range[1],
         dsi=DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
     )
-    return run_offline_tracking(seq, config, derdnet=weights.single)
+    return run_offline_tracking(seq, config, derdnet=weights.single, progress=True)
 
 
 def tracked_trajectory(tracking: OfflineTrackingResult) -> Trajectory:
@@ -286,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
         cameras=cameras,
         time_range_us=time_range,
         max_windows=args.max_windows,
-        progress=sys.stderr.isatty(),
+        progress=True,
     )
     windows = depth.comparisons["tracked"].windows_us
     errors = trajectory_errors(
