@@ -1,6 +1,7 @@
 """DSI construction and fusion speed: 2 M events voted onto D = 100 planes, bilinear, all cores.
 
-For each resolution it times (median of ``--repeats`` runs, after one warm-up that compiles):
+For each resolution it times (median of ``--repeats`` runs taken in turns, after one warm-up that
+compiles):
 
 * ``accumulate_dsi``: the whole build (poses, homographies, undistortion + warp, voting);
 * the voting kernel alone, and a *limit kernel* in the same run that only scatters the same number
@@ -133,13 +134,20 @@ def naive_numpy_votes(transfer, shape, num_packets: int) -> np.ndarray:
 
 
 def median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up (JIT compilation, first-touch page faults)
-    times = []
+    return interleaved_median_ms({"fn": fn}, repeats)["fn"]
+
+
+def interleaved_median_ms(fns: dict, repeats: int) -> dict[str, float]:
+    """Median wall time [ms] of each function, run in turns so that machine noise hits all alike."""
+    for fn in fns.values():
+        fn()  # warm-up (JIT compilation, first-touch page faults)
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: 1e3 * statistics.median(t) for name, t in times.items()}
 
 
 def peak_extra_memory_ratio(events, camera, grid) -> float:
@@ -161,14 +169,20 @@ def peak_extra_memory_ratio(events, camera, grid) -> float:
 def bench_resolution(width, height, num_events, planes, repeats) -> dict:
     events, camera, grid = make_case(width, height, num_events, planes)
     shape = grid.shape
-    full_ms = median_ms(lambda: accumulate_dsi(events, camera, grid), repeats)
-    memory_ratio = peak_extra_memory_ratio(events, camera, grid)
     transfer = transfer_to_reference_plane(events, camera, grid)
     kernel_args = (transfer.x0, transfer.y0, transfer.packet_starts, transfer.scale)
     kernel_args += (transfer.shift_x, transfer.shift_y)
-    vote_ms = median_ms(lambda: vote_bilinear(*kernel_args, np.zeros(shape, np.float32)), repeats)
     base, wx, wy, hits_per_plane = precomputed_votes(transfer, shape)
-    limit_ms = median_ms(lambda: limit_kernel(base, wx, wy, width, np.zeros(shape, np.float32)), repeats)
+    medians = interleaved_median_ms(
+        {
+            "build": lambda: accumulate_dsi(events, camera, grid),
+            "vote": lambda: vote_bilinear(*kernel_args, np.zeros(shape, np.float32)),
+            "limit": lambda: limit_kernel(base, wx, wy, width, np.zeros(shape, np.float32)),
+        },
+        repeats,
+    )
+    full_ms, vote_ms, limit_ms = medians["build"], medians["vote"], medians["limit"]
+    memory_ratio = peak_extra_memory_ratio(events, camera, grid)
 
     naive_events = int(transfer.packet_starts[NAIVE_PACKETS])
     t0 = time.perf_counter()
