@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from tracking_testlib import CAMERA
 
 from geometry.se3 import exp_se3, inverse, log_se3
-from tests.tracking.conftest import CAMERA
 from tracking.align import AlignConfig, Stage, View, _Problem, align, exp_se3_fast
 from tracking.event_image import blur_normalised
 from tracking.robust import robust_loss, robust_weights

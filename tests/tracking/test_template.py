@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from tracking_testlib import CAMERA
 
 from geometry.se3 import exp_se3
-from tests.tracking.conftest import CAMERA
 from tracking.align import sample_warped
 from tracking.template import build_template, keypoint_jacobians, render_occupancy
 

@@ -3,10 +3,10 @@
 
 import numpy as np
 import pytest
+from tracking_testlib import CAMERA, events_at, identity_table
 
 from events import EventArray
 from geometry.se3 import exp_se3, inverse, log_se3, make_pose
-from tests.tracking.conftest import CAMERA, events_at, identity_table
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackStatus
 
 # No reference margin here: keypoints outside the 160x120 view count with E = 0 and would pull the
