@@ -125,7 +125,12 @@ def _fails_cleanly(capsys, argv, out: Path, *words) -> str:
     return err
 
 
-def test_missing_weights_name_the_flags(small_street_root, tmp_path, capsys):
+def test_without_weights_and_no_shipped_ones_the_flags_are_named(
+    small_street_root, tmp_path, capsys, monkeypatch
+):
+    import mapping.derdnet.shipped as shipped
+
+    monkeypatch.setattr(shipped, "weights_folder", lambda: tmp_path / "no_weights")
     out = tmp_path / "out"
     argv = ["depth", "--sequence", str(small_street_root), "--out", str(out)]
     _fails_cleanly(capsys, argv, out, "--weights-single EVEN ODD", "--weights-multi EVEN ODD")
