@@ -5,6 +5,8 @@
     slam-run --sequence zurich_city_04a --data-root /data/dsec --poses pose.bag \\
         --map-poses es-ptam/zurich_city_04_a/stamped_traj_estimate.txt
 
+``online`` (ES-PTAM-like): after a GT bootstrap of the first keyframe, keyframe maps come only from the
+tracked poses (baseline-to-depth and coverage keyframe policy); ATE / ARE against GT.
 ``offline`` (the paper's downstream tracking): keyframe maps from DERD-Net depth (or ``--map-source``
 argmax / gt) of DSIs on ground-truth poses, the left camera tracked through the range against them,
 ATE / ARE against GT. ``reprojection`` (the paper's "Reprojection" rows): ``offline``, then the DSIs
@@ -36,6 +38,7 @@ from sequences.tum import read_tum, write_tum
 from slam.cli.common import default_run_dir, fresh_output_dir, require_new_output_dir, run_cli
 from slam.depth_comparison import ComparisonConfig, ComparisonWeights, default_weights
 from slam.offline_tracking import OfflineTrackingConfig, OfflineTrackingResult, run_offline_tracking
+from slam.online_slam import OnlineConfig, OnlineResult, run_online
 from slam.reprojection import REPORT_FIELDS, PoseSourceDepth, depth_by_pose_source
 from slam.window_dsi import DsiConfig
 
@@ -60,7 +63,7 @@ def _parser() -> argparse.ArgumentParser:
         "--poses", type=Path, help="ground-truth poses: LiDAR-IMU odometry bag or TUM file (DSEC)"
     )
     parser.add_argument(
-        "--mode", choices=["offline", "reprojection"], default="reprojection", help="what to run"
+        "--mode", choices=["offline", "reprojection", "online"], default="reprojection", help="what to run"
     )
     parser.add_argument(
         "--map-source",
@@ -111,7 +114,19 @@ def track_offline(
     return run_offline_tracking(seq, config, derdnet=weights.single, progress=True)
 
 
-def tracked_trajectory(tracking: OfflineTrackingResult) -> Trajectory:
+def track_online(seq, args: argparse.Namespace, weights: ComparisonWeights, time_range) -> OnlineResult:
+    """ES-PTAM-like tracking and mapping: maps only from tracked poses after a GT bootstrap."""
+    config = OnlineConfig(
+        map_source=args.map_source,
+        pixel_filter=args.filter,
+        t0_us=None if time_range is None else time_range[0],
+        t1_us=None if time_range is None else time_range[1],
+        dsi=DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
+    )
+    return run_online(seq, config, derdnet=weights.single, progress=True)
+
+
+def tracked_trajectory(tracking: OfflineTrackingResult | OnlineResult) -> Trajectory:
     """The tracker's OK poses as a trajectory (LOST frames are left out)."""
     ok = [r for r in tracking.results if r.ok]
     if len(ok) < 2:
@@ -121,10 +136,12 @@ def tracked_trajectory(tracking: OfflineTrackingResult) -> Trajectory:
     return Trajectory(np.array([r.t_us for r in ok], np.int64), np.stack([r.T_world_cam for r in ok]))
 
 
-def _tracking_summary(tracking: OfflineTrackingResult | None) -> dict:
+def _tracking_summary(tracking: OfflineTrackingResult | OnlineResult | None) -> dict:
     if tracking is None:
         return {}
+    extra = {"keyframes": len(tracking.keyframe_times_us)} if isinstance(tracking, OnlineResult) else {}
     return {
+        **extra,
         "frames": len(tracking.results),
         "lost": tracking.num_lost,
         "relocalizations": tracking.relocalizations,
@@ -139,7 +156,7 @@ def _finish_offline(args, seq, out, tracking, estimate, alignment, started) -> i
     report = {
         "version": REPORT_VERSION,
         "sequence": seq.name,
-        "mode": "offline",
+        "mode": args.mode,
         "cameras": "monocular" if args.monocular else "stereo",
         "map_source": args.map_source,
         "tracking": {**errors.to_dict(), **_tracking_summary(tracking)},
@@ -151,7 +168,7 @@ def _finish_offline(args, seq, out, tracking, estimate, alignment, started) -> i
     }
     t = report["tracking"]
     text = (
-        f"# {seq.name}: offline tracking ({report['cameras']}, {args.map_source} maps)\n\n"
+        f"# {seq.name}: {args.mode} tracking ({report['cameras']}, {args.map_source} maps)\n\n"
         f"ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° ({t['alignment']} alignment, "
         f"{t['num_pairs']} poses); {t['lost']} of {t['frames']} frames LOST; real-time factor "
         f"{t['realtime_factor']:.2f}.\n\n![trajectory](trajectory_top_view.png)\n\n![errors](trajectory_errors.png)\n"
@@ -258,8 +275,12 @@ def _weights(args: argparse.Namespace) -> ComparisonWeights:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.mode == "offline" and args.map_poses is not None:
-        raise ConfigError("--map-poses belongs to --mode reprojection; offline mode tracks the poses itself")
+    if args.mode != "reprojection" and args.map_poses is not None:
+        raise ConfigError(
+            f"--map-poses belongs to --mode reprojection; {args.mode} mode tracks the poses itself"
+        )
+    if args.mode == "online" and args.map_source == "gt":
+        raise ConfigError("--mode online maps from tracked poses: use --map-source derdnet or argmax")
     name = Path(args.sequence).name if Path(args.sequence).is_dir() else args.sequence
     out = args.out or default_run_dir(Path("runs"), name)
     require_new_output_dir(out)
@@ -272,10 +293,13 @@ def run(args: argparse.Namespace) -> int:
     tracking = None
     if args.map_poses is not None:
         map_poses = read_tum(args.map_poses)
+    elif args.mode == "online":
+        tracking = track_online(seq, args, weights, time_range)
+        map_poses = tracked_trajectory(tracking)
     else:
         tracking = track_offline(seq, args, weights, time_range)
         map_poses = tracked_trajectory(tracking)
-    if args.mode == "offline":
+    if args.mode in ("offline", "online"):
         return _finish_offline(args, seq, out, tracking, map_poses, alignment, started)
     depth = depth_by_pose_source(
         seq,

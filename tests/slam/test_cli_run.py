@@ -84,3 +84,21 @@ def test_reprojection_with_tracked_poses(small_street_long_root, tmp_path):
     assert report["mode"] == "reprojection" and "frames" in report["tracking"]
     assert set(report["depth"]) == {"gt", "tracked", "relative_change"}
     assert report["depth"]["tracked"]["derdnet"]["orig"]["n_points"] > 0
+
+
+def test_online_run_maps_from_its_own_poses(small_street_long_root, tmp_path):
+    out = tmp_path / "online"
+    args = ["--sequence", str(small_street_long_root), "--mode", "online", "--map-source", "argmax"]
+    assert main([*args, "--threads", "1", "--out", str(out)]) == 0
+    t = json.loads((out / "report.json").read_text())["tracking"]
+    assert t["keyframes"] >= 3  # the GT bootstrap plus keyframes from tracked poses
+    assert t["lost"] < t["frames"] / 2
+    assert t["ate_rmse_m"] < 0.3  # 0.8 s of driving (~5.6 m), mapping only from tracked poses
+    assert "online tracking" in (out / "report.md").read_text()
+
+
+def test_online_cannot_map_from_ground_truth_depth(small_street_long_root, tmp_path, capsys):
+    out = tmp_path / "online"
+    args = ["--sequence", str(small_street_long_root), "--mode", "online", "--map-source", "gt"]
+    assert main([*args, "--out", str(out)]) == 2
+    assert "tracked poses" in capsys.readouterr().err
