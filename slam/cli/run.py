@@ -37,6 +37,7 @@ from sequences.registry import DEFAULT_SEQUENCE, open_sequence
 from sequences.tum import read_tum, write_tum
 from slam.cli.common import default_run_dir, fresh_output_dir, require_new_output_dir, run_cli
 from slam.depth_comparison import ComparisonConfig, ComparisonWeights, default_weights
+from slam.observer import NullObserver
 from slam.offline_tracking import OfflineTrackingConfig, OfflineTrackingResult, run_offline_tracking
 from slam.online_slam import OnlineConfig, OnlineResult, run_online
 from slam.reprojection import REPORT_FIELDS, PoseSourceDepth, depth_by_pose_source
@@ -95,6 +96,15 @@ def _parser() -> argparse.ArgumentParser:
         help="trajectory alignment for ATE/ARE (default: se3 stereo, sim3 monocular)",
     )
     parser.add_argument("--out", type=Path, help="new run folder (default runs/<sequence>/<time>)")
+    rerun = parser.add_mutually_exclusive_group()
+    rerun.add_argument(
+        "--rerun-save", type=Path, help="write the Rerun recording here (online mode; default: none)"
+    )
+    rerun.add_argument("--rerun-spawn", action="store_true", help="stream the recording to a new viewer")
+    rerun.add_argument("--rerun-connect", metavar="ADDR", help="stream the recording to a running viewer")
+    rerun.add_argument(
+        "--rerun", action="store_true", help="record into <run folder>/recording.rrd (open with slam-view)"
+    )
     parser.add_argument("--threads", type=int, default=None, help="numba / torch threads (default: all)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (DERD-Net)")
     return parser
@@ -114,7 +124,22 @@ def track_offline(
     return run_offline_tracking(seq, config, derdnet=weights.single, progress=True)
 
 
-def track_online(seq, args: argparse.Namespace, weights: ComparisonWeights, time_range) -> OnlineResult:
+def make_observer(args: argparse.Namespace, default_path: Path, observer_factory=None):
+    """The recorder the flags ask for, or a NullObserver (the loop runs the same either way).
+
+    ``observer_factory(args, default_path)`` builds the recorder; the ``slam-run`` console script
+    passes the Rerun one from :mod:`viz.run_entry` (the loop itself never imports a viewer).
+    """
+    if not (args.rerun or args.rerun_save or args.rerun_spawn or args.rerun_connect):
+        return NullObserver()
+    if observer_factory is None:
+        raise ConfigError("Rerun recording needs the slam-run command (viz.run_entry), not slam.cli.run")
+    return observer_factory(args, default_path)
+
+
+def track_online(
+    seq, args: argparse.Namespace, weights: ComparisonWeights, time_range, observer=None
+) -> OnlineResult:
     """ES-PTAM-like tracking and mapping: maps only from tracked poses after a GT bootstrap."""
     config = OnlineConfig(
         map_source=args.map_source,
@@ -123,7 +148,7 @@ def track_online(seq, args: argparse.Namespace, weights: ComparisonWeights, time
         t1_us=None if time_range is None else time_range[1],
         dsi=DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
     )
-    return run_online(seq, config, derdnet=weights.single, progress=True)
+    return run_online(seq, config, derdnet=weights.single, progress=True, observer=observer)
 
 
 def tracked_trajectory(tracking: OfflineTrackingResult | OnlineResult) -> Trajectory:
@@ -151,7 +176,7 @@ def _tracking_summary(tracking: OfflineTrackingResult | OnlineResult | None) -> 
     }
 
 
-def _finish_offline(args, seq, out, tracking, estimate, alignment, started) -> int:
+def _finish_offline(args, seq, out, tracking, estimate, alignment, started, recording=None) -> int:
     errors = trajectory_errors(estimate, seq.trajectory, alignment=alignment)
     report = {
         "version": REPORT_VERSION,
@@ -182,6 +207,8 @@ def _finish_offline(args, seq, out, tracking, estimate, alignment, started) -> i
         plot_top_view(seq.trajectory, errors, staging / "trajectory_top_view.png")
         plot_errors_over_time(errors, staging / "trajectory_errors.png")
         (staging / "report.md").write_text(text)
+        if recording is not None and recording.is_file():
+            recording.replace(staging / "recording.rrd")
     print(text.split("\n\n![")[0])
     print(f"run folder: {out}/ (report.md, report.json, trajectories/, plots)")
     return 0
@@ -274,7 +301,7 @@ def _weights(args: argparse.Namespace) -> ComparisonWeights:
     return ComparisonWeights.load(single=args.weights)
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, observer_factory=None) -> int:
     if args.mode != "reprojection" and args.map_poses is not None:
         raise ConfigError(
             f"--map-poses belongs to --mode reprojection; {args.mode} mode tracks the poses itself"
@@ -291,16 +318,22 @@ def run(args: argparse.Namespace) -> int:
     time_range = None if args.time_range is None else tuple(round(t * 1e6) for t in args.time_range)
     started = time.perf_counter()
     tracking = None
+    recording = None
     if args.map_poses is not None:
         map_poses = read_tum(args.map_poses)
     elif args.mode == "online":
-        tracking = track_online(seq, args, weights, time_range)
+        # --rerun records beside the run folder first and moves in with it when the run is complete
+        out.parent.mkdir(parents=True, exist_ok=True)
+        recording = out.parent / f".{out.name}.recording.rrd"
+        observer = make_observer(args, recording, observer_factory)
+        tracking = track_online(seq, args, weights, time_range, observer)
         map_poses = tracked_trajectory(tracking)
+        observer.on_finish(map_poses, {"sequence": seq.name, "mode": args.mode})
     else:
         tracking = track_offline(seq, args, weights, time_range)
         map_poses = tracked_trajectory(tracking)
     if args.mode in ("offline", "online"):
-        return _finish_offline(args, seq, out, tracking, map_poses, alignment, started)
+        return _finish_offline(args, seq, out, tracking, map_poses, alignment, started, recording)
     depth = depth_by_pose_source(
         seq,
         {"gt": seq.trajectory, "tracked": map_poses},
@@ -339,9 +372,5 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _main(argv: list[str] | None) -> int:
-    return run(_parser().parse_args(argv))
-
-
-def main(argv: list[str] | None = None) -> int:
-    return run_cli(_main, argv)
+def main(argv: list[str] | None = None, observer_factory=None) -> int:
+    return run_cli(lambda a: run(_parser().parse_args(a), observer_factory), argv)

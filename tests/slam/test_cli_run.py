@@ -102,3 +102,29 @@ def test_online_cannot_map_from_ground_truth_depth(small_street_long_root, tmp_p
     args = ["--sequence", str(small_street_long_root), "--mode", "online", "--map-source", "gt"]
     assert main([*args, "--out", str(out)]) == 2
     assert "tracked poses" in capsys.readouterr().err
+
+
+def test_online_run_records_a_rerun_file_through_the_command(small_street_long_root, tmp_path):
+    from viz.run_entry import main as command
+
+    out = tmp_path / "recorded"
+    args = [
+        "--sequence",
+        str(small_street_long_root),
+        "--mode",
+        "online",
+        "--map-source",
+        "argmax",
+        "--rerun",
+    ]
+    assert command([*args, "--threads", "1", "--out", str(out)]) == 0
+    recording = out / "recording.rrd"
+    assert recording.is_file() and recording.stat().st_size > 10_000
+    assert not list(tmp_path.glob(".recorded*")), "the recording moved into the run folder"
+
+
+def test_recording_flags_without_the_viewer_layer_are_refused(small_street_long_root, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["--sequence", str(small_street_long_root), "--mode", "online", "--map-source", "argmax"]
+    assert main([*args, "--rerun", "--out", str(out)]) == 2
+    assert "viz.run_entry" in capsys.readouterr().err
