@@ -3,8 +3,9 @@
 A :class:`Keyframe` is a semi-dense depth map of a reference view (``T_world_rv``). The
 :class:`LocalMap` keeps the last ``max_keyframes`` of them and exposes their union as world points
 with weights (the depth confidence normalised per keyframe to [0, 1]), each keyframe's cloud filtered
-by MC-EMVS' radius outlier removal. ES-PTAM replaces the map by the newest keyframe
-(``max_keyframes = 1``); a few keyframes give a wider map when the camera turns.
+by MC-EMVS' radius outlier removal and optionally grown by a few pixels (``grow_px``). ES-PTAM
+replaces the map by the newest keyframe (``max_keyframes = 1``); a few keyframes give a wider map when
+the camera turns.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 from core.errors import ConfigError, InputError
 from geometry.camera import PinholeCamera
 from geometry.se3 import check_rigid, inverse, transform_points
+from mapping.depth_from_dsi import morphological_filter
 from mapping.depth_map import SemiDenseDepth, radius_outlier_mask
 
 
@@ -59,19 +61,32 @@ class LocalMap:
         max_keyframes: keyframes kept; adding one more drops the oldest.
         radius_m, min_neighbors: radius outlier removal per keyframe (0 neighbours disables it).
         min_weight: points whose normalised confidence is below this are dropped.
+        grow_px: after the outlier removal, grow each depth map by this many pixels (passes of the
+            4-neighbour morphological filter, MC-EMVS' "MF": a new pixel takes its nearest neighbour's
+            depth). DSI depth maps are 1-px-wide edge lines, thinner than the edges of a full-resolution
+            event image, whose width is the motion over a frame; against such thin templates an aligned
+            frame costs about as much as an empty event image, so the tracker reports it LOST.
     """
 
     def __init__(
-        self, max_keyframes: int = 1, radius_m: float = 0.3, min_neighbors: int = 3, min_weight: float = 0.0
+        self,
+        max_keyframes: int = 1,
+        radius_m: float = 0.3,
+        min_neighbors: int = 3,
+        min_weight: float = 0.0,
+        grow_px: int = 0,
     ):
         if max_keyframes < 1:
             raise ConfigError(f"max_keyframes must be >= 1, got {max_keyframes}")
         if radius_m <= 0 or min_neighbors < 0:
             raise ConfigError("radius_m must be > 0 and min_neighbors >= 0")
+        if grow_px < 0:
+            raise ConfigError(f"grow_px must be >= 0, got {grow_px}")
         self.max_keyframes = max_keyframes
         self.radius_m = radius_m
         self.min_neighbors = min_neighbors
         self.min_weight = min_weight
+        self.grow_px = grow_px
         self._clouds: list[_Cloud] = []
         self.version = 0  # bumped on every change, so users can tell when to re-render
 
@@ -93,6 +108,19 @@ class LocalMap:
         keep = weights >= self.min_weight
         if self.min_neighbors > 0 and len(points_rv):
             keep &= radius_outlier_mask(points_rv, self.radius_m, self.min_neighbors)
+        if self.grow_px > 0 and keep.any():
+            # grow the filtered map (growing first would give outliers neighbours of their own)
+            u, v = uv[keep, 0].astype(int), uv[keep, 1].astype(int)
+            d = np.full(depth.depth_m.shape, np.nan, np.float32)
+            d[v, u] = depth.depth_m[v, u]
+            grown = SemiDenseDepth(d, depth.confidence, depth.camera, depth.T_world_rv)
+            for _ in range(self.grow_px):
+                grown = morphological_filter(grown)
+            points_rv, uv = grown.points_rv()
+            conf = depth.confidence[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(np.float64)
+            conf = np.where(np.isfinite(conf), conf, 0.0)
+            weights = conf / top if top > 0 else np.ones_like(conf)
+            keep = np.ones(len(points_rv), bool)
         points = transform_points(keyframe.T_world_rv, points_rv[keep])
         self._clouds.append(_Cloud(int(keyframe.t_us), points, weights[keep], keyframe.T_world_rv.copy()))
         self._clouds.sort(key=lambda c: c.t_us)

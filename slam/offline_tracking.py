@@ -99,6 +99,12 @@ class OfflineTrackingConfig:
         max_keyframes: keyframes in the local map.
         radius_m: radius outlier removal radius of each keyframe cloud (``argmax`` maps only: GT depth
             has no outliers, and a fixed radius would strip the sparse far points).
+        grow_px: grow each ``argmax`` / ``derdnet`` keyframe map by this many pixels after the outlier
+            removal (see :class:`~mapping.local_map.LocalMap`). Their 1-px edge lines are thinner than the
+            edges of a 640x480 event image: without it the tracker declares aligned frames LOST
+            (no_alignment, cost ratio about 1) and, not recovering, loses most of the synthetic street
+            (74 of 96 frames over 2-5 s with argmax maps, 0 with ``grow_px=1``). ``gt`` maps (event
+            pixels of a window) are as wide as the events already.
         tracker: tracker parameters; None takes ``TrackerConfig.for_resolution``.
         t0_us, t1_us: restrict the range (absolute µs); None = the whole sequence.
         use_right: stack right-camera residuals.
@@ -115,6 +121,7 @@ class OfflineTrackingConfig:
     pixel_filter: Literal["orig", "denser"] = "orig"
     max_keyframes: int = 2
     radius_m: float = 0.3
+    grow_px: int = 1
     tracker: TrackerConfig | None = None
     t0_us: int | None = None
     t1_us: int | None = None
@@ -213,7 +220,10 @@ def run_offline_tracking(
         raise InputError(f"no keyframe time inside {t0}..{t1} µs of {sequence.name!r}")
     neighbors = 0 if config.map_source == "gt" else 3
     local_map = LocalMap(
-        max_keyframes=config.max_keyframes, radius_m=config.radius_m, min_neighbors=neighbors
+        max_keyframes=config.max_keyframes,
+        radius_m=config.radius_m,
+        min_neighbors=neighbors,
+        grow_px=0 if config.map_source == "gt" else config.grow_px,
     )
     results: list[TrackResult] = []
     tracking_s = mapping_s = 0.0

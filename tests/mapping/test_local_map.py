@@ -70,3 +70,23 @@ def test_bad_parameters_and_keyframes_are_refused():
     )
     with pytest.raises(InputError):
         Keyframe(0, bad)
+
+
+def test_grow_px_thickens_the_filtered_map_and_not_its_outliers():
+    """DSI maps are 1-px lines, thinner than 640x480 event edges: ``grow_px`` widens them (MC-EMVS' MF)
+    after the outlier removal, so an isolated outlier does not gain neighbours and survive."""
+    depth = np.full(CAM.shape_hw, np.nan, np.float32)
+    depth[20, 10:50] = 4.0  # a 1-px edge line
+    depth[40, 5] = 40.0  # an isolated outlier
+    conf = np.where(np.isfinite(depth), 2.0, 1.0).astype(np.float32)
+    kf = Keyframe(0, SemiDenseDepth(depth, conf, CAM, np.eye(4)))
+    thin = LocalMap(radius_m=0.5, min_neighbors=3)
+    assert thin.add_keyframe(kf) == 40
+    grown = LocalMap(radius_m=0.5, min_neighbors=3, grow_px=1)
+    assert grown.add_keyframe(kf) == 3 * 40 + 2  # the line, a row above and below, one pixel at each end
+    uv = CAM.project(grown.points)
+    assert np.all(grown.points[:, 2] < 10)  # the outlier is gone, grown or not
+    assert set(np.rint(uv[:, 1]).astype(int)) == {19, 20, 21}
+    assert np.all((grown.weights > 0) & (grown.weights <= 1))
+    with pytest.raises(ConfigError):
+        LocalMap(grow_px=-1)
