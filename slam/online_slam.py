@@ -45,6 +45,8 @@ class OnlineConfig:
         min_coverage: a new keyframe also when the local map covers less of the view than this.
         max_keyframes: keyframes kept in the local map.
         radius_m: radius outlier removal of each keyframe cloud.
+        grow_px: pixels each keyframe's depth map is grown by after outlier removal (DSI edge maps are
+            one pixel wide; event edges at full resolution are several, see OfflineTrackingConfig).
         t0_us, t1_us: restrict the range (absolute µs); None = the whole sequence.
         dsi: DSI parameters.
         tracker: tracker parameters; None takes ``TrackerConfig.for_resolution``.
@@ -56,6 +58,7 @@ class OnlineConfig:
     min_coverage: float = 0.3
     max_keyframes: int = 2
     radius_m: float = 0.3
+    grow_px: int = 1
     t0_us: int | None = None
     t1_us: int | None = None
     dsi: DsiConfig = field(default_factory=DsiConfig)
@@ -182,7 +185,9 @@ def run_online(
     candidates = gt_builder.reference_times(t0, t1)
     if len(candidates) < 2:
         raise InputError(f"{sequence.name}: fewer than two DSI windows in {t0}..{t1} µs; nothing to track")
-    local_map = LocalMap(max_keyframes=config.max_keyframes, radius_m=config.radius_m, min_neighbors=3)
+    local_map = LocalMap(
+        max_keyframes=config.max_keyframes, radius_m=config.radius_m, min_neighbors=3, grow_px=config.grow_px
+    )
 
     # Bootstrap: the first window's DSI on GT poses, the tracker at the GT pose there.
     start = time.perf_counter()

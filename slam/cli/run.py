@@ -178,13 +178,20 @@ def _tracking_summary(tracking: OfflineTrackingResult | OnlineResult | None) -> 
 
 def _finish_offline(args, seq, out, tracking, estimate, alignment, started, recording=None) -> int:
     errors = trajectory_errors(estimate, seq.trajectory, alignment=alignment)
+    # The run starts at the GT pose, so unaligned errors are meaningful too; on a nearly straight drive
+    # a position-only alignment barely constrains the roll about the driving direction.
+    unaligned = trajectory_errors(estimate, seq.trajectory, alignment="none")
     report = {
         "version": REPORT_VERSION,
         "sequence": seq.name,
         "mode": args.mode,
         "cameras": "monocular" if args.monocular else "stereo",
         "map_source": args.map_source,
-        "tracking": {**errors.to_dict(), **_tracking_summary(tracking)},
+        "tracking": {
+            **errors.to_dict(),
+            **_tracking_summary(tracking),
+            "unaligned": {"ate_rmse_m": unaligned.ate_m.rmse, "are_rmse_deg": unaligned.are_deg.rmse},
+        },
         "timing_s": {
             "total": time.perf_counter() - started,
             "tracking": tracking.tracking_s,
