@@ -14,6 +14,10 @@ import numpy as np
 
 from geometry.camera import CameraModel, PinholeCamera
 from geometry.trajectory import Trajectory
+from mapping import SemiDenseDepth
+from mapping.dsi import Dsi
+from sequences.sequence import Sequence
+from tracking.tracker import TrackResult
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,6 +69,44 @@ class PoseUpdate:
     diagnostics: dict[str, float] = field(default_factory=dict)
     event_image: np.ndarray | None = None
     residual_image: np.ndarray | None = None
+
+
+def keyframe_view(
+    index: int,
+    t_us: int,
+    dsi: Dsi,
+    depth: SemiDenseDepth,
+    sequence: Sequence,
+    map_source: str,
+    pose_source: str,
+) -> KeyframeView:
+    """What observers are told about a keyframe: its DSI, selection and depth next to the GT."""
+    maps = {map_source: depth.depth_m}
+    if sequence.depth_gt is not None:
+        found = sequence.depth_gt.nearest(t_us, sequence.dsi_windows.step_us // 2)
+        if found is not None:
+            maps["gt"] = found[1]
+    grid = dsi.grid
+    return KeyframeView(
+        index=index,
+        t_us=t_us,
+        T_world_rv=grid.T_world_rv,
+        camera=grid.camera,
+        depths_m=grid.planes.depths_m,
+        dsi=dsi.votes,
+        confidence=depth.confidence,
+        selection=np.isfinite(depth.depth_m),
+        depth_maps_m=maps,
+        pose_source=pose_source,
+    )
+
+
+def pose_update(r: TrackResult) -> PoseUpdate:
+    """A tracker result as observers see it."""
+    diagnostics = {"cost": r.cost, "iterations": r.iterations, "inliers": r.inliers}
+    return PoseUpdate(
+        r.t_us, r.T_world_cam, r.status.name.lower(), {k: float(v) for k, v in diagnostics.items()}
+    )
 
 
 class SlamObserver(Protocol):

@@ -28,6 +28,7 @@ from mapping import SemiDenseDepth, argmax_depth, pixel_filter
 from mapping.derdnet import DerdNetCheckpoint, predict_depth, selection_mask
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
+from slam.observer import NullObserver, SlamObserver, keyframe_view, pose_update
 from slam.window_dsi import DsiConfig, WindowDsiBuilder
 from tracking.event_image import splat_bilinear, undistort_events
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult
@@ -182,16 +183,22 @@ def run_offline_tracking(
     config: OfflineTrackingConfig | None = None,
     derdnet: SequenceOf[DerdNetCheckpoint] = (),
     progress: bool = False,
+    observer: SlamObserver | None = None,
 ) -> OfflineTrackingResult:
     """Track the left camera through the sequence against keyframe maps built on GT poses.
 
-    ``derdnet`` is the ensemble whose depth builds the maps when ``config.map_source == "derdnet"``.
+    ``derdnet`` is the ensemble whose depth builds the maps when ``config.map_source == "derdnet"``;
+    ``observer`` hears about every keyframe, local map and pose (see :mod:`slam.observer`).
 
     The tracker starts at the GT pose and velocity (over the next 10 ms) of the first keyframe, as
     ES-PTAM bootstraps from GT; every keyframe is added to the local map when the tracked time
     reaches it.
     """
     config = config or OfflineTrackingConfig()
+    observer = observer or NullObserver()
+    observer.on_start(
+        sequence.name, dict(sequence.rig.cameras), dict(sequence.rig.T_left_cam), sequence.trajectory
+    )
     camera = tracking_camera(sequence)
     tcfg = config.tracker or TrackerConfig.for_resolution(camera.resolution_wh, use_right=config.use_right)
     rig = sequence.rig
@@ -238,23 +245,31 @@ def run_offline_tracking(
         unit="keyframe",
         disable=not progress,
     )
-    for t_key, t_end in keyframes:
+    for index, (t_key, t_end) in enumerate(keyframes):
         start = time.perf_counter()
+        fused = None
         if builder is None:
             kf = gt_depth_keyframe(sequence, t_key, config.gt_mask_half_window_us, table=left_table)
         elif config.map_source == "argmax":
-            kf = Keyframe(t_key, argmax_depth(builder.build(t_key).fused))
+            fused = builder.build(t_key).fused
+            kf = Keyframe(t_key, argmax_depth(fused))
         else:
             fused = builder.build(t_key).fused
             mask = selection_mask(fused.votes, pixel_filter(config.pixel_filter, sequence.dataset))
             kf = Keyframe(t_key, predict_depth(fused, mask, list(derdnet)))
         local_map.add_keyframe(kf)
         tracker.set_map(local_map.points)
+        if fused is not None:
+            observer.on_keyframe(
+                keyframe_view(index, t_key, fused, kf.depth, sequence, config.map_source, "gt")
+            )
+        observer.on_local_map(t_key, local_map.points, local_map.weights)
         if config.relocalize and results and not results[-1].ok and results[-1].reason != "too_few_events":
             tracker.reset(kf.T_world_rv, t_key, tracker.velocity)
             relocalizations += 1
         mapping_s += time.perf_counter() - start
         events = sequence.events["left"].read(t_key, t_end)
+        n_before = len(results)
         start = time.perf_counter()
         if config.use_right and right is not None:
             n = tcfg.events_per_frame
@@ -265,6 +280,8 @@ def run_offline_tracking(
         else:
             results.extend(tracker.feed(events))
         tracking_s += time.perf_counter() - start
+        for r in results[n_before:]:
+            observer.on_pose(pose_update(r))
     ok = [r for r in results if r.ok]
     errors = errors_unaligned = errors_all = None
     if len(results) >= 3:

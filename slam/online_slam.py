@@ -27,7 +27,7 @@ from mapping.derdnet import DerdNetCheckpoint, predict_depth, selection_mask
 from mapping.dsi import Dsi
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
-from slam.observer import KeyframeView, NullObserver, PoseUpdate, SlamObserver
+from slam.observer import NullObserver, SlamObserver, keyframe_view, pose_update
 from slam.offline_tracking import _gt_start, tracking_camera
 from slam.window_dsi import DsiConfig, WindowDsiBuilder
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult
@@ -116,43 +116,6 @@ def _errors(sequence: Sequence, poses: Trajectory, alignment: str) -> Trajectory
     return trajectory_errors(poses, gt, alignment=alignment)
 
 
-def keyframe_view(
-    index: int,
-    t_us: int,
-    dsi: Dsi,
-    depth: SemiDenseDepth,
-    sequence: Sequence,
-    map_source: str,
-    pose_source: str,
-) -> KeyframeView:
-    """What observers are told about a keyframe: its DSI, selection and depth next to the GT."""
-    maps = {map_source: depth.depth_m}
-    if sequence.depth_gt is not None:
-        found = sequence.depth_gt.nearest(t_us, sequence.dsi_windows.step_us // 2)
-        if found is not None:
-            maps["gt"] = found[1]
-    grid = dsi.grid
-    return KeyframeView(
-        index=index,
-        t_us=t_us,
-        T_world_rv=grid.T_world_rv,
-        camera=grid.camera,
-        depths_m=grid.planes.depths_m,
-        dsi=dsi.votes,
-        confidence=depth.confidence,
-        selection=np.isfinite(depth.depth_m),
-        depth_maps_m=maps,
-        pose_source=pose_source,
-    )
-
-
-def _pose_update(r: TrackResult) -> PoseUpdate:
-    diagnostics = {"cost": r.cost, "iterations": r.iterations, "inliers": r.inliers}
-    return PoseUpdate(
-        r.t_us, r.T_world_cam, r.status.name.lower(), {k: float(v) for k, v in diagnostics.items()}
-    )
-
-
 def run_online(
     sequence: Sequence,
     config: OnlineConfig | None = None,
@@ -219,7 +182,7 @@ def run_online(
         previous = t_ref
         results.extend(frames)
         for r in frames:
-            observer.on_pose(_pose_update(r))
+            observer.on_pose(pose_update(r))
         for r in frames:
             if r.ok and r.t_us > knots_t[-1]:
                 knots_t.append(r.t_us)

@@ -98,7 +98,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, help="new run folder (default runs/<sequence>/<time>)")
     rerun = parser.add_mutually_exclusive_group()
     rerun.add_argument(
-        "--rerun-save", type=Path, help="write the Rerun recording here (online mode; default: none)"
+        "--rerun-save", type=Path, help="write the Rerun recording of the tracking and mapping here"
     )
     rerun.add_argument("--rerun-spawn", action="store_true", help="stream the recording to a new viewer")
     rerun.add_argument("--rerun-connect", metavar="ADDR", help="stream the recording to a running viewer")
@@ -111,7 +111,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def track_offline(
-    seq, args: argparse.Namespace, weights: ComparisonWeights, time_range
+    seq, args: argparse.Namespace, weights: ComparisonWeights, time_range, observer=None
 ) -> OfflineTrackingResult:
     """The offline experiment: maps on GT poses, the left camera tracked against them."""
     config = OfflineTrackingConfig(
@@ -121,7 +121,7 @@ def track_offline(
         t1_us=None if time_range is None else time_range[1],
         dsi=DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
     )
-    return run_offline_tracking(seq, config, derdnet=weights.single, progress=True)
+    return run_offline_tracking(seq, config, derdnet=weights.single, progress=True, observer=observer)
 
 
 def make_observer(args: argparse.Namespace, default_path: Path, observer_factory=None):
@@ -325,20 +325,17 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
     time_range = None if args.time_range is None else tuple(round(t * 1e6) for t in args.time_range)
     started = time.perf_counter()
     tracking = None
-    recording = None
+    # --rerun records beside the run folder first and moves in with it when the run is complete
+    out.parent.mkdir(parents=True, exist_ok=True)
+    recording = out.parent / f".{out.name}.recording.rrd"
+    observer = make_observer(args, recording, observer_factory)
     if args.map_poses is not None:
         map_poses = read_tum(args.map_poses)
-    elif args.mode == "online":
-        # --rerun records beside the run folder first and moves in with it when the run is complete
-        out.parent.mkdir(parents=True, exist_ok=True)
-        recording = out.parent / f".{out.name}.recording.rrd"
-        observer = make_observer(args, recording, observer_factory)
-        tracking = track_online(seq, args, weights, time_range, observer)
-        map_poses = tracked_trajectory(tracking)
-        observer.on_finish(map_poses, {"sequence": seq.name, "mode": args.mode})
     else:
-        tracking = track_offline(seq, args, weights, time_range)
+        track = track_online if args.mode == "online" else track_offline
+        tracking = track(seq, args, weights, time_range, observer)
         map_poses = tracked_trajectory(tracking)
+    observer.on_finish(map_poses, {"sequence": seq.name, "mode": args.mode})
     if args.mode in ("offline", "online"):
         return _finish_offline(args, seq, out, tracking, map_poses, alignment, started, recording)
     depth = depth_by_pose_source(
@@ -370,6 +367,8 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
         write_tum(
             staging / "trajectories" / ("map_poses.tum" if tracking is None else "estimate.tum"), map_poses
         )
+        if recording.is_file():
+            recording.replace(staging / "recording.rrd")
         (staging / "report.json").write_text(json.dumps(report, indent=2))
         plot_top_view(seq.trajectory, errors, staging / "trajectory_top_view.png")
         plot_errors_over_time(errors, staging / "trajectory_errors.png")

@@ -128,3 +128,12 @@ def test_recording_flags_without_the_viewer_layer_are_refused(small_street_long_
     args = ["--sequence", str(small_street_long_root), "--mode", "online", "--map-source", "argmax"]
     assert main([*args, "--rerun", "--out", str(out)]) == 2
     assert "viz.run_entry" in capsys.readouterr().err
+
+
+def test_offline_run_records_keyframes_and_poses(small_street_root, tmp_path):
+    from viz.run_entry import main as command
+
+    out = tmp_path / "offline_recorded"
+    args = ["--sequence", str(small_street_root), "--mode", "offline", "--map-source", "argmax", "--rerun"]
+    assert command([*args, "--threads", "1", "--out", str(out)]) == 0
+    assert (out / "recording.rrd").stat().st_size > 10_000
