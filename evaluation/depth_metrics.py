@@ -324,6 +324,13 @@ def _row_items(rows: Any) -> list[tuple[str, DepthMetrics]]:
     return [(str(name), metrics) for name, metrics in items]
 
 
+def metric_cells(metrics: DepthMetrics, length_unit: Literal["cm", "m"]) -> list[str]:
+    """The ten metrics and #Points of one row as table cells, in the paper's order and units."""
+    if length_unit not in _LENGTH_SCALE:
+        raise InputError(f"length_unit must be 'cm' or 'm', got {length_unit!r}")
+    return _metric_cells(metrics, _LENGTH_SCALE[length_unit])
+
+
 def _metric_cells(metrics: DepthMetrics, length_scale: float) -> list[str]:
     cells = []
     for _, field_name, scale in _COLUMNS:

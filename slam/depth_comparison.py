@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from core.errors import ConfigError, InputError
 from evaluation import DSEC_BAD_PIX, MVSEC_BAD_PIX, DepthMetrics, StereoConstants, compute_depth_metrics
+from evaluation.depth_metrics import metric_cells
 from mapping import ArgmaxDepthConfig, DepthPlanes, Dsi, argmax_depth, morphological_filter, pixel_filter
 from mapping.derdnet import (
     DerdNetCheckpoint,
@@ -629,19 +630,19 @@ def run_depth_comparison(
     )
 
 
-# The paper's column headers (Tables 2, 8, 9) and how a DepthMetrics field is printed under them.
-_COLUMNS: tuple[tuple[str, str, float | None], ...] = (
-    ("Mean Err [{unit}]", "mae_m", None),
-    ("Median Err [{unit}]", "median_ae_m", None),
-    ("bad-pix [%]", "bad_pix_pct", 1.0),
-    ("SILog Err [×100]", "silog", 100.0),
-    ("AErrR [%]", "aerr_rel_pct", 1.0),
-    ("log RMSE [×100]", "log_rmse", 100.0),
-    ("δ < 1.25 [%]", "delta1_pct", 1.0),
-    ("δ < 1.25² [%]", "delta2_pct", 1.0),
-    ("δ < 1.25³ [%]", "delta3_pct", 1.0),
+# The paper's column headers (Tables 2, 8, 9), in evaluation.metric_cells' order.
+_HEADERS = (
+    "Mean Err [{unit}]",
+    "Median Err [{unit}]",
+    "bad-pix [%]",
+    "SILog Err [×100]",
+    "AErrR [%]",
+    "log RMSE [×100]",
+    "δ < 1.25 [%]",
+    "δ < 1.25² [%]",
+    "δ < 1.25³ [%]",
+    "#Points [million]",
 )
-_LENGTH_SCALE = {"cm": 100.0, "m": 1.0}
 
 
 def comparison_table(result: DepthComparison, cameras: str) -> str:
@@ -651,13 +652,9 @@ def comparison_table(result: DepthComparison, cameras: str) -> str:
     and log RMSE x100, #Points in million; "–" where a metric is undefined (no pixel with GT).
     """
     unit = result.length_unit
-    headers = ["Algorithm", "Modality", *(h.format(unit=unit) for h, _, _ in _COLUMNS), "#Points [million]"]
+    headers = ["Algorithm", "Modality", *(h.format(unit=unit) for h in _HEADERS)]
     lines = ["| " + " | ".join(headers) + " |", "|" + "|".join([":---", ":---", *["---:"] * 10]) + "|"]
     for method, f, m in result.rows(cameras):
-        cells = [method_label(method, cameras), modality_label(cameras, f)]
-        for _, name, scale in _COLUMNS:
-            value = getattr(m, name) * (_LENGTH_SCALE[unit] if scale is None else scale)
-            cells.append("–" if math.isnan(value) else f"{value:.2f}")
-        cells.append(f"{m.n_points / 1e6:.4f}")
+        cells = [method_label(method, cameras), modality_label(cameras, f), *metric_cells(m, unit)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -26,6 +26,7 @@ from geometry.se3 import exp_se3, inverse, log_se3, transform_points
 from geometry.trajectory import Trajectory
 from mapping import SemiDenseDepth, argmax_depth, pixel_filter
 from mapping.derdnet import DerdNetCheckpoint, predict_depth, selection_mask
+from mapping.dsi import Dsi
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
 from slam.observer import NullObserver, SlamObserver, keyframe_view, pose_update
@@ -68,7 +69,21 @@ def gt_depth_keyframe(
     return Keyframe(t_map, SemiDenseDepth(d, votes.astype(np.float32), cam, T))
 
 
-def _errors(sequence: Sequence, results: list[TrackResult], alignment: str) -> TrajectoryErrors:
+def keyframe_depth(
+    dsi: Dsi,
+    map_source: str,
+    filter_name: str,
+    dataset: str,
+    derdnet: SequenceOf[DerdNetCheckpoint],
+) -> SemiDenseDepth:
+    """Keyframe depth of a DSI: MC-EMVS argmax (``"argmax"``) or DERD-Net at the selected pixels."""
+    if map_source == "argmax":
+        return argmax_depth(dsi)
+    mask = selection_mask(dsi.votes, pixel_filter(filter_name, dataset))
+    return predict_depth(dsi, mask, list(derdnet))
+
+
+def tracking_errors(sequence: Sequence, results: list[TrackResult], alignment: str) -> TrajectoryErrors:
     """ATE / ARE of the results' poses against GT interpolated at their own stamps (exact association)."""
     t = np.array([r.t_us for r in results], np.int64)
     estimate = Trajectory(t, np.stack([r.T_world_cam for r in results]))
@@ -81,7 +96,7 @@ def pose_error(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     return float(np.rad2deg(np.linalg.norm(e[3:]))), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
 
 
-def _gt_start(sequence: Sequence, t_us: int) -> tuple[np.ndarray, int, np.ndarray]:
+def gt_start(sequence: Sequence, t_us: int) -> tuple[np.ndarray, int, np.ndarray]:
     """GT pose at t_us and the body velocity over the following 10 ms (within the trajectory)."""
     t1 = min(t_us + 10_000, sequence.trajectory.end_us)
     T0, T1 = sequence.trajectory.interpolate(np.array([t_us, t1]))
@@ -235,7 +250,7 @@ def run_offline_tracking(
     results: list[TrackResult] = []
     tracking_s = mapping_s = 0.0
     relocalizations = 0
-    msg = tracker.reset(*_gt_start(sequence, int(key_times[0])))
+    msg = tracker.reset(*gt_start(sequence, int(key_times[0])))
     if msg:
         raise InputError(f"the first GT pose is unusable: {msg}")
     ends = [*key_times[1:].tolist(), t1]
@@ -250,13 +265,12 @@ def run_offline_tracking(
         fused = None
         if builder is None:
             kf = gt_depth_keyframe(sequence, t_key, config.gt_mask_half_window_us, table=left_table)
-        elif config.map_source == "argmax":
-            fused = builder.build(t_key).fused
-            kf = Keyframe(t_key, argmax_depth(fused))
         else:
             fused = builder.build(t_key).fused
-            mask = selection_mask(fused.votes, pixel_filter(config.pixel_filter, sequence.dataset))
-            kf = Keyframe(t_key, predict_depth(fused, mask, list(derdnet)))
+            kf = Keyframe(
+                t_key,
+                keyframe_depth(fused, config.map_source, config.pixel_filter, sequence.dataset, derdnet),
+            )
         local_map.add_keyframe(kf)
         tracker.set_map(local_map.points)
         if fused is not None:
@@ -285,10 +299,10 @@ def run_offline_tracking(
     ok = [r for r in results if r.ok]
     errors = errors_unaligned = errors_all = None
     if len(results) >= 3:
-        errors_all = _errors(sequence, results, "none")
+        errors_all = tracking_errors(sequence, results, "none")
     if len(ok) >= 3:
-        errors = _errors(sequence, ok, "se3")
-        errors_unaligned = _errors(sequence, ok, "none")
+        errors = tracking_errors(sequence, ok, "se3")
+        errors_unaligned = tracking_errors(sequence, ok, "none")
     duration_s = (t1 - int(key_times[0])) * 1e-6
     return OfflineTrackingResult(
         results, errors, errors_unaligned, errors_all, tracking_s, mapping_s, duration_s, relocalizations

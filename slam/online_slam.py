@@ -20,15 +20,15 @@ import numpy as np
 from tqdm import tqdm
 
 from core.errors import ConfigError, InputError, SlamError
-from evaluation.trajectory_metrics import TrajectoryErrors, trajectory_errors
+from evaluation.trajectory_metrics import TrajectoryErrors
 from geometry.trajectory import Trajectory
-from mapping import SemiDenseDepth, argmax_depth, pixel_filter
-from mapping.derdnet import DerdNetCheckpoint, predict_depth, selection_mask
+from mapping import SemiDenseDepth
+from mapping.derdnet import DerdNetCheckpoint
 from mapping.dsi import Dsi
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
 from slam.observer import NullObserver, SlamObserver, keyframe_view, pose_update
-from slam.offline_tracking import _gt_start, tracking_camera
+from slam.offline_tracking import gt_start, keyframe_depth, tracking_camera, tracking_errors
 from slam.window_dsi import DsiConfig, WindowDsiBuilder
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult
 
@@ -102,20 +102,6 @@ class OnlineResult:
         return self.tracking_s / self.duration_s if self.duration_s > 0 else float("inf")
 
 
-def _keyframe_depth(
-    dsi: Dsi, config: OnlineConfig, dataset: str, derdnet: SequenceOf[DerdNetCheckpoint]
-) -> SemiDenseDepth:
-    if config.map_source == "argmax":
-        return argmax_depth(dsi)
-    mask = selection_mask(dsi.votes, pixel_filter(config.pixel_filter, dataset))
-    return predict_depth(dsi, mask, list(derdnet))
-
-
-def _errors(sequence: Sequence, poses: Trajectory, alignment: str) -> TrajectoryErrors:
-    gt = Trajectory(poses.t_us, sequence.trajectory.interpolate(poses.t_us))
-    return trajectory_errors(poses, gt, alignment=alignment)
-
-
 def run_online(
     sequence: Sequence,
     config: OnlineConfig | None = None,
@@ -152,16 +138,20 @@ def run_online(
         max_keyframes=config.max_keyframes, radius_m=config.radius_m, min_neighbors=3, grow_px=config.grow_px
     )
 
+    def _depth(dsi: Dsi) -> SemiDenseDepth:
+        return keyframe_depth(dsi, config.map_source, config.pixel_filter, sequence.dataset, derdnet)
+
     # Bootstrap: the first window's DSI on GT poses, the tracker at the GT pose there.
     start = time.perf_counter()
     t_first = int(candidates[0])
-    first = Keyframe(
-        t_first, _keyframe_depth(gt_builder.build(t_first).fused, config, sequence.dataset, derdnet)
-    )
+    first_dsi = gt_builder.build(t_first).fused
+    first = Keyframe(t_first, _depth(first_dsi))
     local_map.add_keyframe(first)
     tracker.set_map(local_map.points)
+    observer.on_keyframe(keyframe_view(0, t_first, first_dsi, first.depth, sequence, config.map_source, "gt"))
+    observer.on_local_map(t_first, local_map.points, local_map.weights)
     mapping_s = time.perf_counter() - start
-    message = tracker.reset(*_gt_start(sequence, t_first))
+    message = tracker.reset(*gt_start(sequence, t_first))
     if message:
         raise InputError(f"the first GT pose is unusable: {message}")
     w0, _ = sequence.dsi_windows.window_at(t_first)
@@ -202,7 +192,7 @@ def run_online(
         start = time.perf_counter()
         builder = WindowDsiBuilder(sequence, config.dsi, trajectory=tracked)
         dsi = builder.build(t_key).fused
-        depth = _keyframe_depth(dsi, config, sequence.dataset, derdnet)
+        depth = _depth(dsi)
         local_map.add_keyframe(Keyframe(t_key, depth))
         tracker.set_map(local_map.points)
         mapping_s += time.perf_counter() - start
@@ -221,8 +211,7 @@ def run_online(
         raise SlamError(f"{sequence.name}: the tracker produced no pose")
     errors = errors_unaligned = None
     if len(ok) >= 3:
-        poses = Trajectory(np.array([r.t_us for r in ok], np.int64), np.stack([r.T_world_cam for r in ok]))
-        errors, errors_unaligned = _errors(sequence, poses, "se3"), _errors(sequence, poses, "none")
+        errors, errors_unaligned = tracking_errors(sequence, ok, "se3"), tracking_errors(sequence, ok, "none")
     return OnlineResult(
         results, keyframes, errors, errors_unaligned, tracking_s, mapping_s, (previous - t_first) * 1e-6
     )

@@ -110,18 +110,24 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def track_offline(
+def track(
     seq, args: argparse.Namespace, weights: ComparisonWeights, time_range, observer=None
-) -> OfflineTrackingResult:
-    """The offline experiment: maps on GT poses, the left camera tracked against them."""
-    config = OfflineTrackingConfig(
-        map_source=args.map_source,
-        pixel_filter=args.filter,
-        t0_us=None if time_range is None else time_range[0],
-        t1_us=None if time_range is None else time_range[1],
-        dsi=DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
+) -> OfflineTrackingResult | OnlineResult:
+    """Offline (maps on GT poses) or online (maps from tracked poses after a GT bootstrap) tracking."""
+    options = {
+        "map_source": args.map_source,
+        "pixel_filter": args.filter,
+        "t0_us": None if time_range is None else time_range[0],
+        "t1_us": None if time_range is None else time_range[1],
+        "dsi": DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
+    }
+    if args.mode == "online":
+        return run_online(
+            seq, OnlineConfig(**options), derdnet=weights.single, progress=True, observer=observer
+        )
+    return run_offline_tracking(
+        seq, OfflineTrackingConfig(**options), derdnet=weights.single, progress=True, observer=observer
     )
-    return run_offline_tracking(seq, config, derdnet=weights.single, progress=True, observer=observer)
 
 
 def make_observer(args: argparse.Namespace, default_path: Path, observer_factory=None):
@@ -135,20 +141,6 @@ def make_observer(args: argparse.Namespace, default_path: Path, observer_factory
     if observer_factory is None:
         raise ConfigError("Rerun recording needs the slam-run command (viz.run_entry), not slam.cli.run")
     return observer_factory(args, default_path)
-
-
-def track_online(
-    seq, args: argparse.Namespace, weights: ComparisonWeights, time_range, observer=None
-) -> OnlineResult:
-    """ES-PTAM-like tracking and mapping: maps only from tracked poses after a GT bootstrap."""
-    config = OnlineConfig(
-        map_source=args.map_source,
-        pixel_filter=args.filter,
-        t0_us=None if time_range is None else time_range[0],
-        t1_us=None if time_range is None else time_range[1],
-        dsi=DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
-    )
-    return run_online(seq, config, derdnet=weights.single, progress=True, observer=observer)
 
 
 def tracked_trajectory(tracking: OfflineTrackingResult | OnlineResult) -> Trajectory:
@@ -332,7 +324,6 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
     if args.map_poses is not None:
         map_poses = read_tum(args.map_poses)
     else:
-        track = track_online if args.mode == "online" else track_offline
         tracking = track(seq, args, weights, time_range, observer)
         map_poses = tracked_trajectory(tracking)
     observer.on_finish(map_poses, {"sequence": seq.name, "mode": args.mode})
