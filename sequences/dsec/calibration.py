@@ -16,14 +16,13 @@ import os
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import yaml
 
 from core.errors import InputError
 from geometry.camera import CameraModel, PinholeCamera
-from geometry.se3 import check_rigid, compose, inverse, make_pose
+from geometry.se3 import compose, inverse, make_pose
+from sequences.yaml_tree import YamlTree
 
 _MODELS = {"radtan": "radtan", "plumb_bob": "radtan", "equidistant": "equidistant", "none": "none"}
 
@@ -149,51 +148,21 @@ class DsecCalibration:
         return PinholeCamera(Q[2, 3], Q[2, 3], -Q[0, 3], -Q[1, 3], self.rect_resolution_wh)
 
 
-class _YamlTree:
-    """A parsed yaml file that reports missing or malformed keys by their dotted path and file."""
+class _YamlTree(YamlTree):
+    """A DSEC calibration file (``what``: its name) that reports missing keys by dotted path and file."""
 
     def __init__(self, path: Path, what: str) -> None:
-        self.path = path
-        if not path.is_file():
-            raise InputError(
-                f"DSEC calibration file not found: {path}. Expected {what} from <seq>_calibration.zip, "
-                "i.e. <seq>/calibration/cam_to_cam.yaml and cam_to_lidar.yaml."
-            )
-        try:
-            self.tree = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-            raise InputError(f"Cannot parse {path} as yaml: {exc}") from exc
-        if not isinstance(self.tree, dict):
-            raise InputError(f"{path} is not a yaml mapping; expected the DSEC {what}.")
-
-    def has(self, key: str) -> bool:
-        node: Any = self.tree
-        for part in key.split("."):
-            if not isinstance(node, dict) or part not in node:
-                return False
-            node = node[part]
-        return True
-
-    def get(self, key: str) -> Any:
-        node: Any = self.tree
-        for part in key.split("."):
-            if not isinstance(node, dict) or part not in node:
-                raise InputError(
-                    f"{self.path}: missing key '{key}'. The file should be an unmodified DSEC "
-                    "calibration file; restore the key from the sequence's calibration zip."
-                )
-            node = node[part]
-        return node
-
-    def array(self, key: str, shape: tuple[int, ...]) -> np.ndarray:
-        value = self.get(key)
-        try:
-            a = np.array(value, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"{self.path}: '{key}' must be numeric, got {value!r}") from exc
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            raise InputError(f"{self.path}: '{key}' must be a finite array of shape {shape}, got {value!r}")
-        return a
+        super().__init__(
+            path,
+            not_found="DSEC calibration file not found: {path}. Expected "
+            + what
+            + " from <seq>_calibration.zip, "
+            "i.e. <seq>/calibration/cam_to_cam.yaml and cam_to_lidar.yaml.",
+            expected=f"the DSEC {what}",
+            missing_key_advice="The file should be an unmodified DSEC calibration file; restore the key from "
+            "the sequence's calibration zip.",
+            parse_hint=False,
+        )
 
     def vector(self, key: str, sizes: tuple[int, ...]) -> np.ndarray:
         value = self.get(key)
@@ -207,14 +176,6 @@ class _YamlTree:
                 f"{self.path}: '{key}' must be a list of {sizes_text} finite numbers, got {value!r}"
             )
         return a
-
-    def rigid(self, key: str) -> np.ndarray:
-        return check_rigid(self.array(key, (4, 4)), name=f"{self.path}: '{key}'", atol=1e-5)
-
-    def rotation(self, key: str) -> np.ndarray:
-        R = self.array(key, (3, 3))
-        check_rigid(make_pose(R, np.zeros(3)), name=f"{self.path}: '{key}'", atol=1e-5)
-        return R
 
     def resolution(self, key: str) -> tuple[int, int]:
         wh = self.vector(key, (2,))

@@ -18,14 +18,13 @@ import os
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import yaml
 
 from core.errors import InputError
 from geometry.camera import CameraModel, PinholeCamera, dsi_virtual_camera
-from geometry.se3 import check_rigid, inverse, make_pose
+from geometry.se3 import inverse
+from sequences.yaml_tree import YamlTree
 
 # Kalibr distortion names -> geometry.camera models
 _MODELS = {"equidistant": "equidistant", "radtan": "radtan", "none": "none"}
@@ -96,56 +95,18 @@ class MvsecCalibration:
         return dsi_virtual_camera(self.virtual_P, self.left.resolution_wh)
 
 
-class _Camchain:
+class _Camchain(YamlTree):
     """A parsed camchain yaml that reports missing or malformed keys by dotted path and file."""
 
     def __init__(self, path: Path) -> None:
-        self.path = path
-        if not path.is_file():
-            raise InputError(f"MVSEC calibration file not found: {path}. Expected the Kalibr {_SOURCE}.")
-        try:
-            self.tree = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-            raise InputError(f"Cannot parse {path} as yaml: {exc}. Expected the Kalibr {_SOURCE}.") from exc
-        if not isinstance(self.tree, dict):
-            raise InputError(f"{path} is not a yaml mapping; expected the Kalibr {_SOURCE}.")
-
-    def has(self, key: str) -> bool:
-        node: Any = self.tree
-        for part in key.split("."):
-            if not isinstance(node, dict) or part not in node:
-                return False
-            node = node[part]
-        return True
-
-    def get(self, key: str) -> Any:
-        if not self.has(key):
-            raise InputError(
-                f"{self.path}: missing key '{key}'. Use the unmodified {_SOURCE}; MVSEC's version "
-                "also holds rectification_matrix and projection_matrix for each camera."
-            )
-        node: Any = self.tree
-        for part in key.split("."):
-            node = node[part]
-        return node
-
-    def array(self, key: str, shape: tuple[int, ...]) -> np.ndarray:
-        value = self.get(key)
-        try:
-            a = np.array(value, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"{self.path}: '{key}' must be numeric, got {value!r}") from exc
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            raise InputError(f"{self.path}: '{key}' must be a finite array of shape {shape}, got {value!r}")
-        return a
-
-    def rigid(self, key: str) -> np.ndarray:
-        return check_rigid(self.array(key, (4, 4)), name=f"{self.path}: '{key}'", atol=1e-5)
-
-    def rotation(self, key: str) -> np.ndarray:
-        R = self.array(key, (3, 3))
-        check_rigid(make_pose(R, np.zeros(3)), name=f"{self.path}: '{key}'", atol=1e-5)
-        return R
+        super().__init__(
+            path,
+            not_found="MVSEC calibration file not found: {path}. Expected the Kalibr " + _SOURCE + ".",
+            expected=f"the Kalibr {_SOURCE}",
+            missing_key_advice=f"Use the unmodified {_SOURCE}; MVSEC's version also holds "
+            "rectification_matrix and projection_matrix for each camera.",
+            parse_hint=True,
+        )
 
     def camera(self, cam: str) -> CameraModel:
         model = self.get(f"{cam}.camera_model")
