@@ -6,8 +6,9 @@ from pathlib import Path
 import cv2
 import pytest
 import torch
+from test_depth_comparison import TEN_METRICS, tiny_checkpoint
+from test_depth_comparison import D as D_PLANES
 
-from mapping.derdnet import DerdNet, DerdNetMetadata, save_checkpoint
 from slam.cli.eval import FIGURE_COLUMNS, main
 from slam.depth_comparison import CAMERA_SETUPS, FILTERS, METHODS
 
@@ -25,28 +26,12 @@ PAPER_HEADERS = (
     "δ < 1.25³ [%]",
     "#Points [million]",
 )
-TEN_METRICS = (
-    "mae_m",
-    "median_ae_m",
-    "bad_pix_pct",
-    "silog",
-    "aerr_rel_pct",
-    "log_rmse",
-    "delta1_pct",
-    "delta2_pct",
-    "delta3_pct",
-    "n_points",
-)
+# D of the tiny networks (tests/slam/test_depth_comparison.py), as a command-line value
+D = str(D_PLANES)
 
 
-# D = 20 keeps the tiny networks' Conv3d (the CPU cost) small
-D = "20"
-
-
-def _save(path: Path, outputs: int, seed: int, **meta) -> str:
-    torch.manual_seed(seed)
-    values = {"num_planes": int(D), "zmin_m": 4.0, "zmax_m": 50.0, "spacing": "inverse"} | meta
-    save_checkpoint(path, DerdNet(3, outputs, channels=2, hidden=8), DerdNetMetadata(3, outputs, **values))
+def _save(path: Path, outputs: int, seed: int, **range_m) -> str:
+    tiny_checkpoint(path, outputs, seed, **range_m)
     return str(path)
 
 
@@ -57,7 +42,7 @@ def weights(tmp_path_factory):
     return {
         "single": [_save(d / "s_even.pth", 1, 0), _save(d / "s_odd.pth", 1, 1)],
         "multi": [_save(d / "m_even.pth", 9, 2), _save(d / "m_odd.pth", 9, 3)],
-        "mvsec_range": [_save(d / "r_even.pth", 1, 0, zmin_m=1.0, zmax_m=6.5)] * 2,
+        "mvsec_range": [_save(d / "r_even.pth", 1, 0, zmin=1.0, zmax=6.5)] * 2,
     }
 
 
