@@ -29,6 +29,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Callable
 from collections.abc import Sequence as SequenceOf
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,7 @@ from tqdm import tqdm
 from core.errors import ConfigError, InputError
 from evaluation import DSEC_BAD_PIX, MVSEC_BAD_PIX, DepthMetrics, StereoConstants, compute_depth_metrics
 from evaluation.depth_metrics import metric_cells
+from geometry.camera import PinholeCamera
 from mapping import ArgmaxDepthConfig, DepthPlanes, Dsi, argmax_depth, morphological_filter, pixel_filter
 from mapping.derdnet import (
     DerdNetCheckpoint,
@@ -214,6 +216,8 @@ class WindowMaps:
 
     Attributes:
         t_ref_us: reference time.
+        T_world_rv: (4, 4) pose of the reference view (from the poses that built the DSI).
+        camera: the DSI's virtual pinhole.
         gt_m: (H, W) float32 ground-truth depth [m], NaN = none.
         confidence: setup -> (H, W) float32 ray-density maximum of its DSI.
         selection: (setup, filter) -> (H, W) bool DERD-Net pixel selection.
@@ -221,6 +225,8 @@ class WindowMaps:
     """
 
     t_ref_us: int
+    T_world_rv: np.ndarray
+    camera: PinholeCamera
     gt_m: np.ndarray
     confidence: dict[str, np.ndarray]
     selection: dict[tuple[str, str], np.ndarray]
@@ -497,6 +503,7 @@ def run_depth_comparison(
     keep_maps: int = 0,
     bad_pix: StereoConstants | None = None,
     progress: bool = False,
+    on_window: Callable[[WindowMaps], None] | None = None,
 ) -> DepthComparison:
     """Evaluate the paper's methods on the protocol windows of a sequence.
 
@@ -511,6 +518,8 @@ def run_depth_comparison(
             figures; a chosen window without GT keeps nothing).
         bad_pix: override of :func:`bad_pix_constants`.
         progress: show a progress bar over windows.
+        on_window: called with every evaluated window's maps as soon as they are made (e.g. to write
+            them to disk), whether or not they are kept.
 
     Returns:
         the pooled metrics of every (setup, method, filter) and the kept maps.
@@ -573,7 +582,7 @@ def run_depth_comparison(
                     f"are (H, W) = {window.grid.camera.shape_hw}"
                 )
             dsis = {"stereo": window.fused, "monocular": window.per_camera["left"]}
-            maps = WindowMaps(int(t_ref), gt, {}, {}, {})
+            maps = WindowMaps(int(t_ref), window.grid.T_world_rv, window.grid.camera, gt, {}, {}, {})
             for cameras in setups:
                 dsi = dsis[cameras]
                 groups = {k: weights.members(cameras, k) for k in ("single", "multi")}
@@ -599,6 +608,8 @@ def run_depth_comparison(
                         truths.setdefault(key, []).append(gt[has])
                         points[key] = points.get(key, 0) + int(np.count_nonzero(has))
                         maps.depth_m[key] = depth[method]
+            if on_window is not None:
+                on_window(maps)
             if index in keep:
                 kept.append(maps)
             evaluated.append(int(t_ref))

@@ -151,3 +151,34 @@ class NullObserver:
 
     def on_finish(self, estimate, report) -> None:
         pass
+
+
+class ObserverGroup(NullObserver):
+    """Passes every hook to each of ``observers`` in order (e.g. the run folder writer and a viewer)."""
+
+    def __init__(self, *observers: SlamObserver) -> None:
+        self.observers = observers
+
+    def on_start(self, name, cameras, T_left_cam, gt) -> None:
+        for o in self.observers:
+            o.on_start(name, cameras, T_left_cam, gt)
+
+    def on_events(self, camera, t_us, T_world_cam, event_image) -> None:
+        for o in self.observers:
+            o.on_events(camera, t_us, T_world_cam, event_image)
+
+    def on_keyframe(self, keyframe) -> None:
+        for o in self.observers:
+            o.on_keyframe(keyframe)
+
+    def on_local_map(self, t_us, points_world, weights) -> None:
+        for o in self.observers:
+            o.on_local_map(t_us, points_world, weights)
+
+    def on_pose(self, update) -> None:
+        for o in self.observers:
+            o.on_pose(update)
+
+    def on_finish(self, estimate, report) -> None:
+        for o in self.observers:
+            o.on_finish(estimate, report)

@@ -10,13 +10,21 @@ errors cost in depth.
 from __future__ import annotations
 
 import dataclasses
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from core.errors import InputError
 from evaluation.depth_metrics import DepthMetrics
 from geometry.trajectory import Trajectory, format_time_range_s
 from sequences.sequence import Sequence
-from slam.depth_comparison import ComparisonConfig, ComparisonWeights, DepthComparison, run_depth_comparison
+from slam.depth_comparison import (
+    ComparisonConfig,
+    ComparisonWeights,
+    DepthComparison,
+    WindowMaps,
+    run_depth_comparison,
+)
 
 # report.json names of the comparison's methods (the ensemble when there is one, else the member)
 REPORT_METHODS = {"mcemvs": ("argmax",), "derdnet": ("derdnet", "derdnet_member")}
@@ -73,6 +81,7 @@ def depth_by_pose_source(
     time_range_us: tuple[int, int] | None = None,
     max_windows: int | None = None,
     progress: bool = False,
+    on_window: Callable[[str, WindowMaps], None] | None = None,
 ) -> PoseSourceDepth:
     """Run the depth comparison once per pose source on the windows all sources cover.
 
@@ -82,6 +91,7 @@ def depth_by_pose_source(
         weights: DERD-Net ensembles (``single`` is used for the ``derdnet`` rows).
         cameras: ``"stereo"`` or ``"monocular"``.
         time_range_us: restrict the windows; by default the span every source covers.
+        on_window: called with (pose source, maps) for every evaluated window.
     """
     for source, trajectory in poses.items():
         _check_covers(trajectory, sequence, source)
@@ -100,6 +110,7 @@ def depth_by_pose_source(
             max_windows=max_windows,
             camera_setups=(cameras,),
             progress=progress,
+            on_window=None if on_window is None else functools.partial(on_window, source),
         )
         comparisons[source] = result
         by_method: dict[str, dict[str, DepthMetrics]] = {}

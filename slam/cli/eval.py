@@ -10,13 +10,17 @@ camera setup in the paper's layout and units), ``report.json`` (SI units) and ``
 
 slam-eval traj EST GT [--alignment se3|sim3|none] [--window start_end_time.yaml] [--out DIR]
 
+slam-eval run RUN_DIR [--alignment se3|sim3|none] [--out DIR]   (or just: slam-eval RUN_DIR)
+
 ``traj`` computes ATE / ARE of a TUM trajectory against ground truth (:mod:`slam.cli.eval_traj`).
+``run`` re-evaluates a slam-run folder from its own files (:mod:`slam.cli.eval_run`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import cv2
@@ -25,7 +29,7 @@ import numpy as np
 from core.errors import ConfigError
 from mapping.pixel_selection import confidence_to_u8
 from sequences.registry import open_sequence
-from slam.cli import eval_traj
+from slam.cli import eval_run, eval_traj
 from slam.cli.common import default_run_dir, fresh_output_dir, require_new_output_dir, run_cli
 from slam.cli.dsi import colorize_inverse_depth
 from slam.depth_comparison import (
@@ -38,6 +42,7 @@ from slam.depth_comparison import (
     run_depth_comparison,
 )
 
+_COMMANDS = ("depth", "traj", "run", "-h", "--help")
 FIGURE_COLUMNS = ("pixel selection map", "MC-EMVS", "MC-EMVS with F_denser", "DERD-Net", "ground truth")
 # The DERD-Net column shows the first of these that was evaluated (the paper's figure: single-pixel).
 _FIGURE_DERD = ("derdnet", "derdnet_member", "derdnet_multipixel", "derdnet_multipixel_member")
@@ -84,6 +89,7 @@ def _parser() -> argparse.ArgumentParser:
     depth.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     depth.add_argument("--batch-size", type=int, default=2048, help="Sub-DSIs per forward pass")
     eval_traj.add_parser(sub)
+    eval_run.add_parser(sub)
     return parser
 
 
@@ -250,11 +256,16 @@ def run_depth(args: argparse.Namespace) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] not in _COMMANDS and Path(argv[0]).is_dir():
+        argv.insert(0, "run")  # slam-eval RUN_DIR
     args = _parser().parse_args(argv)
     if args.command == "depth":
         return run_depth(args)
     if args.command == "traj":
         return eval_traj.run_traj(args)
+    if args.command == "run":
+        return eval_run.run_eval(args)
     raise ConfigError(f"unknown command {args.command!r}")  # argparse refuses it first
 
 

@@ -14,9 +14,15 @@ rebuilt with the tracked poses and depth measured again (MC-EMVS argmax and DERD
 relative change against the GT-pose run; ``--map-poses FILE`` takes the poses from any TUM file of
 the left camera on the sequence clock instead of tracking (e.g. ES-PTAM's estimate).
 
-The run folder (default ``runs/<sequence>/<time>/``, never an existing one) holds ``config.json``,
-``trajectories/{gt,map_poses}.tum``, ``report.json`` (schema in :func:`build_report`), ``report.md``
-and the plots.
+``--config FILE`` takes the options from a YAML preset (``configs/run/``); flags given on the command
+line override it (:mod:`slam.cli.presets`).
+
+The run folder (default ``runs/<sequence>/<time>/``, never an existing one) holds ``config.yaml`` (the
+resolved options, itself a preset), ``trajectories/{gt,estimate|map_poses}.tum``, ``report.json``
+(schemas in :mod:`slam.run_report`), ``report.md``, the plots, the per-keyframe and per-window depth
+maps and point clouds (:mod:`slam.run_outputs`) and, when asked for, ``recording.rrd``. It is marked
+``INCOMPLETE`` until the run has finished (:mod:`slam.run_folder`). ``slam-eval run RUN_DIR``
+re-evaluates it.
 """
 
 from __future__ import annotations
@@ -29,21 +35,22 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import ConfigError, SlamError
-from evaluation.depth_metrics import DepthMetrics
-from evaluation.trajectory_metrics import TrajectoryErrors, trajectory_errors
+from evaluation.trajectory_metrics import trajectory_errors
 from evaluation.trajectory_plots import plot_errors_over_time, plot_top_view
 from geometry.trajectory import Trajectory
 from sequences.registry import DEFAULT_SEQUENCE, open_sequence
 from sequences.tum import read_tum, write_tum
-from slam.cli.common import default_run_dir, fresh_output_dir, require_new_output_dir, run_cli
-from slam.depth_comparison import ComparisonConfig, ComparisonWeights, default_weights
-from slam.observer import NullObserver
+from slam.cli.common import default_run_dir, require_new_output_dir, run_cli
+from slam.cli.presets import parse_with_preset, write_resolved
+from slam.depth_comparison import ComparisonConfig, ComparisonWeights, bad_pix_constants, default_weights
+from slam.observer import NullObserver, ObserverGroup
 from slam.offline_tracking import OfflineTrackingConfig, OfflineTrackingResult, run_offline_tracking
 from slam.online_slam import OnlineConfig, OnlineResult, run_online
-from slam.reprojection import REPORT_FIELDS, PoseSourceDepth, depth_by_pose_source
+from slam.reprojection import depth_by_pose_source
+from slam.run_folder import run_folder
+from slam.run_outputs import KeyframeWriter, WindowWriter
+from slam.run_report import build_report, report_markdown, tracking_markdown, tracking_report
 from slam.window_dsi import DsiConfig
-
-REPORT_VERSION = 1
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -51,6 +58,11 @@ def _parser() -> argparse.ArgumentParser:
         prog="slam-run",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        help="YAML preset of these options (e.g. configs/run/zurich_city_04a.yaml); flags override it",
     )
     parser.add_argument(
         "--sequence",
@@ -80,7 +92,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--time-range", nargs=2, type=float, metavar=("T0", "T1"), help="[s], sequence clock")
     parser.add_argument("--max-windows", type=int, help="evaluate at most this many DSI windows")
-    parser.add_argument("--monocular", action="store_true", help="left-camera DSIs only (default: stereo)")
+    parser.add_argument(
+        "--monocular",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="left-camera DSIs only (default: stereo)",
+    )
     parser.add_argument("--num-planes", type=int, default=100, help="D of the DSIs (must match the weights)")
     parser.add_argument(
         "--weights",
@@ -103,7 +120,10 @@ def _parser() -> argparse.ArgumentParser:
     rerun.add_argument("--rerun-spawn", action="store_true", help="stream the recording to a new viewer")
     rerun.add_argument("--rerun-connect", metavar="ADDR", help="stream the recording to a running viewer")
     rerun.add_argument(
-        "--rerun", action="store_true", help="record into <run folder>/recording.rrd (open with slam-view)"
+        "--rerun",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="record into <run folder>/recording.rrd (open with slam-view)",
     )
     parser.add_argument("--threads", type=int, default=None, help="numba / torch threads (default: all)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (DERD-Net)")
@@ -168,127 +188,24 @@ def _tracking_summary(tracking: OfflineTrackingResult | OnlineResult | None) -> 
     }
 
 
-def _finish_offline(args, seq, out, tracking, estimate, alignment, started, recording=None) -> int:
+def _finish_offline(args, seq, out: Path, tracking, estimate: Trajectory, alignment: str, started) -> dict:
     errors = trajectory_errors(estimate, seq.trajectory, alignment=alignment)
-    # The run starts at the GT pose, so unaligned errors are meaningful too; on a nearly straight drive
-    # a position-only alignment barely constrains the roll about the driving direction.
     unaligned = trajectory_errors(estimate, seq.trajectory, alignment="none")
-    report = {
-        "version": REPORT_VERSION,
-        "sequence": seq.name,
-        "mode": args.mode,
-        "cameras": "monocular" if args.monocular else "stereo",
-        "map_source": args.map_source,
-        "tracking": {
-            **errors.to_dict(),
-            **_tracking_summary(tracking),
-            "unaligned": {"ate_rmse_m": unaligned.ate_m.rmse, "are_rmse_deg": unaligned.are_deg.rmse},
-        },
-        "timing_s": {
-            "total": time.perf_counter() - started,
-            "tracking": tracking.tracking_s,
-            "mapping": tracking.mapping_s,
-        },
+    report = tracking_report(seq.name, args.mode, _cameras(args), args.map_source, errors, unaligned)
+    report["tracking"].update(_tracking_summary(tracking))
+    report["timing_s"] = {
+        "total": time.perf_counter() - started,
+        "tracking": tracking.tracking_s,
+        "mapping": tracking.mapping_s,
     }
-    t = report["tracking"]
-    text = (
-        f"# {seq.name}: {args.mode} tracking ({report['cameras']}, {args.map_source} maps)\n\n"
-        f"ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° ({t['alignment']} alignment, "
-        f"{t['num_pairs']} poses); {t['lost']} of {t['frames']} frames LOST; real-time factor "
-        f"{t['realtime_factor']:.2f}.\n\n![trajectory](trajectory_top_view.png)\n\n![errors](trajectory_errors.png)\n"
-    )
-    with fresh_output_dir(out) as staging:
-        (staging / "config.json").write_text(json.dumps(vars(args), indent=2, default=str))
-        (staging / "trajectories").mkdir()
-        write_tum(staging / "trajectories" / "gt.tum", seq.trajectory)
-        write_tum(staging / "trajectories" / "estimate.tum", estimate)
-        (staging / "report.json").write_text(json.dumps(report, indent=2))
-        plot_top_view(seq.trajectory, errors, staging / "trajectory_top_view.png")
-        plot_errors_over_time(errors, staging / "trajectory_errors.png")
-        (staging / "report.md").write_text(text)
-        if recording is not None and recording.is_file():
-            recording.replace(staging / "recording.rrd")
-    print(text.split("\n\n![")[0])
-    print(f"run folder: {out}/ (report.md, report.json, trajectories/, plots)")
-    return 0
+    write_tum(out / "trajectories" / "estimate.tum", estimate)
+    plot_top_view(seq.trajectory, errors, out / "trajectory_top_view.png")
+    plot_errors_over_time(errors, out / "trajectory_errors.png")
+    return report
 
 
-def _metrics_subset(m: DepthMetrics) -> dict:
-    d = m.to_dict()
-    return {key: d[key] for key in REPORT_FIELDS}
-
-
-def build_report(
-    args: argparse.Namespace,
-    sequence_name: str,
-    depth: PoseSourceDepth,
-    errors: TrajectoryErrors,
-    timings_s: dict[str, float],
-) -> dict:
-    """``report.json``.
-
-    Schema (version 1)::
-
-        sequence, mode, cameras
-        tracking: {ate_rmse_m, are_rmse_deg, alignment, scale, num_pairs, ate_m: {...}, are_deg: {...}}
-                  (of the poses that rebuilt the DSIs, against ground truth)
-        depth: {<pose source>: {<method>: {<filter>: {mae_m, median_ae_m, bad_pix_pct, n_points}}},
-                relative_change: {<pose source>: {<method>: {<filter>: {same keys, relative}}}}}
-               pose sources "gt" and "tracked"; methods "mcemvs" (argmax) and "derdnet"
-        depth_full: all ten metrics, same nesting
-        timing_s: {dsi, fusion, selection, network, ...}
-    """
-    full = depth.to_dict()
-    short = {
-        source: {m: {f: _metrics_subset(v) for f, v in by_f.items()} for m, by_f in by_m.items()}
-        for source, by_m in depth.metrics.items()
-    }
-    short["relative_change"] = full.get("relative_change", {})
-    return {
-        "version": REPORT_VERSION,
-        "sequence": sequence_name,
-        "mode": args.mode,
-        "cameras": "monocular" if args.monocular else "stereo",
-        "tracking": errors.to_dict(),
-        "depth": short,
-        "depth_full": {k: v for k, v in full.items() if k != "relative_change"},
-        "timing_s": timings_s,
-    }
-
-
-def report_markdown(report: dict) -> str:
-    """report.md: the depth table in the paper's reprojection layout, ATE/ARE and the plots."""
-    t = report["tracking"]
-    lines = [
-        f"# {report['sequence']}: {report['mode']} ({report['cameras']})",
-        "",
-        f"Poses that rebuilt the DSIs: ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° "
-        f"({t['alignment']} alignment, {t['num_pairs']} poses).",
-        "",
-        "| Poses | Method | Pixels | Mean Err [m] | Median Err [m] | bad-pix [%] | #Points | Δ Mean "
-        "| Δ Median |",
-        "|:---|:---|:---|---:|---:|---:|---:|---:|---:|",
-    ]
-    names = {"mcemvs": "MC-EMVS" if report["cameras"] == "stereo" else "EMVS", "derdnet": "DERD-Net"}
-    change = report["depth"].get("relative_change", {})
-    for source in ("gt", "tracked"):
-        for method, by_f in report["depth"][source].items():
-            for f, m in by_f.items():
-                rel = change.get(source, {}).get(method, {}).get(f)
-                d_mean = f"{100 * rel['mae_m']:+.1f} %" if rel else "–"
-                d_median = f"{100 * rel['median_ae_m']:+.1f} %" if rel else "–"
-                lines.append(
-                    f"| {source} | {names[method]} | F_{f} | {m['mae_m']:.3f} | {m['median_ae_m']:.3f} | "
-                    f"{m['bad_pix_pct']:.2f} | {m['n_points']} | {d_mean} | {d_median} |"
-                )
-    lines += [
-        "",
-        "![trajectory](trajectory_top_view.png)",
-        "",
-        "![errors](trajectory_errors.png)",
-        "",
-    ]
-    return "\n".join(lines)
+def _cameras(args: argparse.Namespace) -> str:
+    return "monocular" if args.monocular else "stereo"
 
 
 def _weights(args: argparse.Namespace) -> ComparisonWeights:
@@ -308,66 +225,70 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
     if args.mode == "online" and args.map_source == "gt":
         raise ConfigError("--mode online maps from tracked poses: use --map-source derdnet or argmax")
     name = Path(args.sequence).name if Path(args.sequence).is_dir() else args.sequence
-    out = args.out or default_run_dir(Path("runs"), name)
+    args.out = args.out or default_run_dir(Path("runs"), name)
+    out = args.out
     require_new_output_dir(out)
     weights = _weights(args)
     seq = open_sequence(args.sequence, data_root=args.data_root, poses=args.poses)
-    cameras = "monocular" if args.monocular else "stereo"
+    map_poses = read_tum(args.map_poses) if args.map_poses is not None else None
     alignment = args.alignment or ("sim3" if args.monocular else "se3")
     time_range = None if args.time_range is None else tuple(round(t * 1e6) for t in args.time_range)
-    started = time.perf_counter()
-    tracking = None
-    # --rerun records beside the run folder first and moves in with it when the run is complete
-    out.parent.mkdir(parents=True, exist_ok=True)
-    recording = out.parent / f".{out.name}.recording.rrd"
-    observer = make_observer(args, recording, observer_factory)
-    if args.map_poses is not None:
-        map_poses = read_tum(args.map_poses)
-    else:
-        tracking = track(seq, args, weights, time_range, observer)
-        map_poses = tracked_trajectory(tracking)
-    observer.on_finish(map_poses, {"sequence": seq.name, "mode": args.mode})
-    if args.mode in ("offline", "online"):
-        return _finish_offline(args, seq, out, tracking, map_poses, alignment, started, recording)
+    with run_folder(out):
+        write_resolved(out / "config.yaml", _parser(), args)
+        (out / "trajectories").mkdir()
+        write_tum(out / "trajectories" / "gt.tum", seq.trajectory)
+        started = time.perf_counter()
+        tracking = None
+        viewer = make_observer(args, out / "recording.rrd", observer_factory)
+        observer = ObserverGroup(KeyframeWriter(out), viewer)
+        if map_poses is None:
+            tracking = track(seq, args, weights, time_range, observer)
+            map_poses = tracked_trajectory(tracking)
+        observer.on_finish(map_poses, {"sequence": seq.name, "mode": args.mode})
+        if args.mode in ("offline", "online"):
+            report = _finish_offline(args, seq, out, tracking, map_poses, alignment, started)
+            markdown = tracking_markdown(report)
+        else:
+            report = _finish_reprojection(args, seq, out, weights, tracking, map_poses, alignment, time_range)
+            report["timing_s"]["total"] = time.perf_counter() - started
+            markdown = report_markdown(report)
+        (out / "report.json").write_text(json.dumps(report, indent=2))
+        (out / "report.md").write_text(markdown)
+    print(markdown.split("\n![")[0])
+    print(f"run folder: {out}/ (report.md, report.json, config.yaml, trajectories/, keyframes/, plots)")
+    return 0
+
+
+def _finish_reprojection(args, seq, out: Path, weights, tracking, map_poses, alignment, time_range) -> dict:
+    """Depth from DSIs on GT and on ``map_poses``: the report, with every window written to ``out``."""
     depth = depth_by_pose_source(
         seq,
         {"gt": seq.trajectory, "tracked": map_poses},
         weights,
         config=ComparisonConfig(num_planes=args.num_planes, num_threads=args.threads, device=args.device),
-        cameras=cameras,
+        cameras=_cameras(args),
         time_range_us=time_range,
         max_windows=args.max_windows,
         progress=True,
+        on_window=WindowWriter(out, _cameras(args), bad_pix_constants(seq)),
     )
     windows = depth.comparisons["tracked"].windows_us
-    errors = trajectory_errors(
-        map_poses, seq.trajectory, alignment=alignment, window_us=(windows[0], windows[-1])
-    )
-    timings = {"total": time.perf_counter() - started}
+    window_us = (windows[0], windows[-1])
+    errors = trajectory_errors(map_poses, seq.trajectory, alignment=alignment, window_us=window_us)
+    timings = {}
     for source, comparison in depth.comparisons.items():
         for stage, seconds in comparison.timings_s.items():
             timings[f"{source}.{stage}"] = seconds
-    report = build_report(args, seq.name, depth, errors, timings)
+    report = build_report(seq.name, args.mode, _cameras(args), depth, errors, timings)
+    report["tracking"]["window_us"] = list(window_us)
     report["tracking"].update(_tracking_summary(tracking))
     if tracking is not None:
         report["timing_s"].update({"tracking": tracking.tracking_s, "mapping": tracking.mapping_s})
-    with fresh_output_dir(out) as staging:
-        (staging / "config.json").write_text(json.dumps(vars(args), indent=2, default=str))
-        (staging / "trajectories").mkdir()
-        write_tum(staging / "trajectories" / "gt.tum", seq.trajectory)
-        write_tum(
-            staging / "trajectories" / ("map_poses.tum" if tracking is None else "estimate.tum"), map_poses
-        )
-        if recording.is_file():
-            recording.replace(staging / "recording.rrd")
-        (staging / "report.json").write_text(json.dumps(report, indent=2))
-        plot_top_view(seq.trajectory, errors, staging / "trajectory_top_view.png")
-        plot_errors_over_time(errors, staging / "trajectory_errors.png")
-        (staging / "report.md").write_text(report_markdown(report))
-    print(report_markdown(report).split("\n![")[0])
-    print(f"run folder: {out}/ (report.md, report.json, trajectories/, plots)")
-    return 0
+    write_tum(out / "trajectories" / ("map_poses.tum" if tracking is None else "estimate.tum"), map_poses)
+    plot_top_view(seq.trajectory, errors, out / "trajectory_top_view.png")
+    plot_errors_over_time(errors, out / "trajectory_errors.png")
+    return report
 
 
 def main(argv: list[str] | None = None, observer_factory=None) -> int:
-    return run_cli(lambda a: run(_parser().parse_args(a), observer_factory), argv)
+    return run_cli(lambda a: run(parse_with_preset(_parser(), a), observer_factory), argv)

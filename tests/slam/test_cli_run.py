@@ -41,7 +41,7 @@ def test_reprojection_run_writes_the_report(small_street_root, inputs, tmp_path,
                 entry = report["depth"][source][method][f]
                 assert set(entry) == {"mae_m", "median_ae_m", "bad_pix_pct", "n_points"}
     assert "relative_change" in report["depth"]
-    for name in ("report.md", "config.json", "trajectories/gt.tum", "trajectories/map_poses.tum",
+    for name in ("report.md", "config.yaml", "trajectories/gt.tum", "trajectories/map_poses.tum",
                  "trajectory_top_view.png", "trajectory_errors.png"):  # fmt: skip
         assert (out / name).is_file(), name
     assert "| tracked | MC-EMVS | F_orig |" in (out / "report.md").read_text()

@@ -1,0 +1,137 @@
+"""``report.json`` and ``report.md`` of a run (written by ``slam-run``, rebuilt by ``slam-eval run``)."""
+
+from __future__ import annotations
+
+from evaluation.depth_metrics import DepthMetrics
+from evaluation.trajectory_metrics import TrajectoryErrors
+from slam.reprojection import REPORT_FIELDS, PoseSourceDepth
+
+REPORT_VERSION = 1
+
+
+def _metrics_subset(m: DepthMetrics) -> dict:
+    d = m.to_dict()
+    return {key: d[key] for key in REPORT_FIELDS}
+
+
+def build_report(
+    sequence_name: str,
+    mode: str,
+    cameras: str,
+    depth: PoseSourceDepth,
+    errors: TrajectoryErrors,
+    timings_s: dict[str, float],
+) -> dict:
+    """``report.json``.
+
+    Schema (version 1)::
+
+        version, sequence, mode, cameras
+        tracking: {ate_rmse_m, are_rmse_deg, alignment, scale, num_pairs, ate_m: {...}, are_deg: {...},
+                   T_gt_est, window_us: [first, last window]}
+                  (of the poses that rebuilt the DSIs, against ground truth, over the windows' span)
+        depth: {<pose source>: {<method>: {<filter>: {mae_m, median_ae_m, bad_pix_pct, n_points}}},
+                relative_change: {<pose source>: {<method>: {<filter>: {same keys, relative}}}}}
+               pose sources "gt" and "tracked"; methods "mcemvs" (argmax) and "derdnet"
+        depth_full: all ten metrics, same nesting
+        timing_s: {total, <pose source>.dsi, <pose source>.argmax, <pose source>.derdnet, tracking, mapping}
+    """
+    full = depth.to_dict()
+    short = {
+        source: {m: {f: _metrics_subset(v) for f, v in by_f.items()} for m, by_f in by_m.items()}
+        for source, by_m in depth.metrics.items()
+    }
+    short["relative_change"] = full.get("relative_change", {})
+    return {
+        "version": REPORT_VERSION,
+        "sequence": sequence_name,
+        "mode": mode,
+        "cameras": cameras,
+        "tracking": errors.to_dict(),
+        "depth": short,
+        "depth_full": {k: v for k, v in full.items() if k != "relative_change"},
+        "timing_s": timings_s,
+    }
+
+
+def report_markdown(report: dict) -> str:
+    """report.md: the depth table in the paper's reprojection layout, ATE/ARE and the plots."""
+    t = report["tracking"]
+    lines = [
+        f"# {report['sequence']}: {report['mode']} ({report['cameras']})",
+        "",
+        f"Poses that rebuilt the DSIs: ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° "
+        f"({t['alignment']} alignment, {t['num_pairs']} poses).",
+        "",
+        "| Poses | Method | Pixels | Mean Err [m] | Median Err [m] | bad-pix [%] | #Points | Δ Mean "
+        "| Δ Median |",
+        "|:---|:---|:---|---:|---:|---:|---:|---:|---:|",
+    ]
+    names = {"mcemvs": "MC-EMVS" if report["cameras"] == "stereo" else "EMVS", "derdnet": "DERD-Net"}
+    change = report["depth"].get("relative_change", {})
+    for source in ("gt", "tracked"):
+        for method, by_f in report["depth"][source].items():
+            for f, m in by_f.items():
+                rel = change.get(source, {}).get(method, {}).get(f)
+                d_mean = f"{100 * rel['mae_m']:+.1f} %" if rel else "–"
+                d_median = f"{100 * rel['median_ae_m']:+.1f} %" if rel else "–"
+                lines.append(
+                    f"| {source} | {names[method]} | F_{f} | {m['mae_m']:.3f} | {m['median_ae_m']:.3f} | "
+                    f"{m['bad_pix_pct']:.2f} | {m['n_points']} | {d_mean} | {d_median} |"
+                )
+    lines += [
+        "",
+        "![trajectory](trajectory_top_view.png)",
+        "",
+        "![errors](trajectory_errors.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def tracking_report(
+    sequence_name: str,
+    mode: str,
+    cameras: str,
+    map_source: str,
+    errors: TrajectoryErrors,
+    unaligned: TrajectoryErrors,
+) -> dict:
+    """``report.json`` of an offline / online run.
+
+    Schema (version 1)::
+
+        version, sequence, mode, cameras, map_source
+        tracking: {ate_rmse_m, are_rmse_deg, alignment, scale, num_pairs, ate_m, are_deg, T_gt_est,
+                   unaligned: {ate_rmse_m, are_rmse_deg},
+                   frames, lost, relocalizations, realtime_factor, tracking_s, mapping_s[, keyframes]}
+        timing_s: {total, tracking, mapping}
+
+    The run starts at the GT pose, so the unaligned errors are meaningful too; on a nearly straight
+    drive a position-only alignment barely constrains the roll about the driving direction.
+    """
+    return {
+        "version": REPORT_VERSION,
+        "sequence": sequence_name,
+        "mode": mode,
+        "cameras": cameras,
+        "map_source": map_source,
+        "tracking": {
+            **errors.to_dict(),
+            "unaligned": {"ate_rmse_m": unaligned.ate_m.rmse, "are_rmse_deg": unaligned.are_deg.rmse},
+        },
+    }
+
+
+def tracking_markdown(report: dict) -> str:
+    """report.md of an offline / online run."""
+    t, r = report["tracking"], report
+    text = (
+        f"# {r['sequence']}: {r['mode']} tracking ({r['cameras']}, {r['map_source']} maps)\n\n"
+        f"ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° ({t['alignment']} alignment, "
+        f"{t['num_pairs']} poses); unaligned ATE RMSE {t['unaligned']['ate_rmse_m']:.4f} m, ARE RMSE "
+        f"{t['unaligned']['are_rmse_deg']:.3f}°."
+    )
+    if "frames" in t:
+        text += f" {t['lost']} of {t['frames']} frames LOST; real-time factor {t['realtime_factor']:.2f}."
+    return text + "\n\n![trajectory](trajectory_top_view.png)\n\n![errors](trajectory_errors.png)\n"
