@@ -6,16 +6,31 @@ Times (median of ``--repeats``) each hook on DSEC-size data (640 x 480, D = 100)
 Also measures the stored bytes of each, and projects them to the reference run of the module docstring of
 viz.rerun_observer (30 s, 10 Hz keyframes built twice, 20 event images/s, 100 poses/s, 20 local maps/s).
 
-The loop's own step times are references, not measured here (``--keyframe-step-s``, ``--pose-step-s``):
+The loop's step times of the projection are references (``--keyframe-step-s``, ``--pose-step-s``):
 a DSEC keyframe costs about 2.7 s on this 2-core machine (stack.md: 0.27 s to vote 2 M events onto the
 100 planes, per camera, and about 37k selected pixels at 17k Sub-DSI/s through DERD-Net = 2.2 s), and a
 pose at most 10 ms (100 Hz tracking in real time, the tracking target). A slower loop makes the overhead
 fraction smaller, so these are the conservative (fast) ends.
 
 Overhead fraction = logging time / loop time for one second of the reference run. Target: <= 10 %.
+
+Measured loop overhead: the real offline loop (:func:`slam.offline_tracking.run_offline_tracking`, argmax
+maps) on a small synthetic sequence (``--loop-sequence``, default the registry's ``synthetic_street_tiny``,
+generated into the cache on first use), run ``--loop-repeats`` times with a ``NullObserver`` and with a
+``RerunObserver`` saving to a temporary .rrd, interleaved (the order alternates between repeats), after one
+untimed warm-up of each (numba compilation, first imports). Each timed run covers what ``slam-run`` does
+around the loop: creating the observer, the loop, and ``on_finish`` with the tracked estimate, which
+flushes and closes the recording. Overhead = (median rerun - median null) / median null; the recording
+rate is its bytes per second of the tracked span. This is not the DSEC fraction: a tiny sequence's loop
+is fast (a keyframe in tens of ms), while part of the logging cost does not shrink with the image (the DSI
+thinning samples about 200k voxels per keyframe, each log call has a fixed cost, the recording's file and
+blueprint one per run), and rerun's encoder thread competes with the loop for the cores. Both loops are
+noisy on a shared machine: read the per-repeat times printed beside the medians.
+
 The last line is one JSON object.
 
 Usage: python benchmarks/bench_viz.py [--repeats 5] [--keyframe-step-s 2.7] [--pose-step-s 0.01]
+           [--loop-sequence synthetic_street_tiny] [--loop-repeats 3]
 """
 
 from __future__ import annotations
@@ -34,8 +49,12 @@ import numpy as np
 from geometry.camera import CameraModel, dsi_virtual_camera
 from geometry.se3 import make_pose
 from geometry.so3 import exp_so3
+from geometry.trajectory import Trajectory
 from mapping.depth_planes import DepthPlanes
-from slam.observer import KeyframeView, PoseUpdate
+from sequences.registry import open_sequence
+from slam.observer import KeyframeView, NullObserver, PoseUpdate
+from slam.offline_tracking import OfflineTrackingConfig, run_offline_tracking
+from slam.window_dsi import WindowDsiBuilder
 from viz.rerun_observer import Decimation, RerunObserver
 
 W, H, D = 640, 480, 100
@@ -81,12 +100,74 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+def loop_once(sequence, config: OfflineTrackingConfig, rrd: Path | None) -> tuple[float, float, int, int]:
+    """One offline run as slam-run drives it: (wall seconds, tracked span [s], recording bytes, poses).
+
+    ``rrd`` None runs with a NullObserver; otherwise a RerunObserver saves there.
+    """
+    start = time.perf_counter()
+    observer = NullObserver() if rrd is None else RerunObserver.create("save", path=rrd)
+    if rrd is not None and not isinstance(observer, RerunObserver):
+        raise RuntimeError(f"the Rerun recorder is not available (see the warning above): {type(observer)}")
+    result = run_offline_tracking(sequence, config, observer=observer)
+    ok = [r for r in result.results if r.ok]
+    estimate = None
+    if len(ok) >= 2:
+        estimate = Trajectory(np.array([r.t_us for r in ok], np.int64), np.stack([r.T_world_cam for r in ok]))
+    observer.on_finish(estimate, {"sequence": sequence.name, "mode": "offline"})
+    seconds = time.perf_counter() - start
+    size = 0 if rrd is None else rrd.stat().st_size
+    return seconds, result.duration_s, size, len(result.results)
+
+
+def measured_loop(name: str, repeats: int) -> dict:
+    """Median wall time of the offline loop without and with the recorder (module docstring)."""
+    sequence = open_sequence(name, progress=False)
+    config = OfflineTrackingConfig(map_source="argmax")
+    null_s, rerun_s, rates = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        loop_once(sequence, config, None)  # warm-up: numba compilation
+        loop_once(sequence, config, Path(tmp) / "warmup.rrd")  # warm-up: rerun, blueprint, colour map
+        for i in range(repeats):
+            rrd = Path(tmp) / f"loop{i}.rrd"
+            for kind in ("null", "rerun") if i % 2 == 0 else ("rerun", "null"):
+                if kind == "null":
+                    null_s.append(loop_once(sequence, config, None)[0])
+                else:
+                    seconds, span_s, size, poses = loop_once(sequence, config, rrd)
+                    rerun_s.append(seconds)
+                    rates.append(size / span_s)
+    w, h = sequence.rig.cameras["left"].resolution_wh
+    null, rerun = statistics.median(null_s), statistics.median(rerun_s)
+    return {
+        "sequence": sequence.name,
+        "resolution": f"{w}x{h}",
+        "span_s": span_s,
+        "keyframes": len(WindowDsiBuilder(sequence, config.dsi).reference_times()),
+        "poses": poses,
+        "null_s": null_s,
+        "rerun_s": rerun_s,
+        "loop_s_null": null,
+        "loop_s_rerun": rerun,
+        "overhead": (rerun - null) / null,
+        "mb_per_s": statistics.median(rates) / 1e6,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--keyframe-step-s", type=float, default=2.7)
     parser.add_argument("--pose-step-s", type=float, default=0.01)
+    parser.add_argument(
+        "--loop-sequence",
+        default="synthetic_street_tiny",
+        help="registered sequence or DSEC-layout folder of the measured loop",
+    )
+    parser.add_argument("--loop-repeats", type=int, default=3)
     args = parser.parse_args()
+    if args.repeats < 1 or args.loop_repeats < 1:
+        parser.error("--repeats and --loop-repeats must be >= 1")
     os.environ.setdefault("HOME", tempfile.mkdtemp())
     rng = np.random.default_rng(0)
     dec = Decimation()
@@ -165,11 +246,21 @@ def main() -> None:
     )
     loop_s = RATES["keyframe"] * args.keyframe_step_s + RATES["pose"] * args.pose_step_s
     projected_mb = RUN_S * sum(RATES[key] * sizes[key] for key in RATES) / 1e6
+    loop = measured_loop(args.loop_sequence, args.loop_repeats)
     print(
         f"per keyframe {t_kf * 1e3:.1f} ms ({sizes['keyframe'] / 1e3:.0f} kB), "
         f"per pose {t_pose * 1e6:.0f} µs "
         f"({sizes['pose']:.0f} B), per event image {t_events * 1e3:.2f} ms ({sizes['events'] / 1e3:.1f} kB), "
         f"per local map {t_map * 1e3:.2f} ms ({sizes['local_map'] / 1e3:.1f} kB)",
+        flush=True,
+    )
+    print(
+        f"measured loop ({loop['sequence']}, {loop['resolution']}, {loop['span_s']:.2f} s tracked, "
+        f"{loop['keyframes']} keyframes, {loop['poses']} poses, "
+        f"median of {args.loop_repeats}): null {loop['loop_s_null']:.3f} s "
+        f"({', '.join(f'{t:.3f}' for t in loop['null_s'])}), rerun {loop['loop_s_rerun']:.3f} s "
+        f"({', '.join(f'{t:.3f}' for t in loop['rerun_s'])}), overhead {100 * loop['overhead']:.1f} %, "
+        f"recording {loop['mb_per_s']:.2f} MB per s of sequence",
         flush=True,
     )
     summary = {
@@ -188,6 +279,14 @@ def main() -> None:
         "stored_kb_per_event_image": round(sizes["events"] / 1e3, 1),
         "stored_kb_per_local_map": round(sizes["local_map"] / 1e3, 1),
         "projected_mb_30s_dsec": round(projected_mb, 1),
+        "loop_sequence": loop["sequence"],
+        "loop_repeats": args.loop_repeats,
+        "loop_keyframes": loop["keyframes"],
+        "loop_poses": loop["poses"],
+        "loop_s_null": round(loop["loop_s_null"], 4),
+        "loop_s_rerun": round(loop["loop_s_rerun"], 4),
+        "loop_overhead_fraction_measured": round(loop["overhead"], 4),
+        "recording_mb_per_s_measured": round(loop["mb_per_s"], 3),
     }
     print(json.dumps(summary))
 

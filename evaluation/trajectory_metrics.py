@@ -34,6 +34,8 @@ from geometry.trajectory import Trajectory, format_time_range_s
 
 Alignment = Literal["se3", "sim3", "none"]
 RPG_MAX_DIFF_US = 20_000  # rpg_trajectory_evaluation's association tolerance
+# Below this alignment_conditioning a position-only alignment leaves the roll about the path loose
+POORLY_CONDITIONED = 0.02
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,9 @@ class TrajectoryErrors:
         ate_per_pose_m, are_per_pose_deg: (M,) errors of each pair.
         aligned_estimate: the estimate's matched poses after alignment, at the paired ground-truth
             stamps (for plots).
+        alignment_conditioning: sigma_2 / sigma_1 of the centred ground-truth positions of the pairs.
+            Near 0 they lie on a line, and a position-only alignment (se3 / sim3) leaves the rotation
+            about that line free: ARE then says little (compare the unaligned errors).
     """
 
     ate_m: ErrorStats
@@ -87,6 +92,12 @@ class TrajectoryErrors:
     ate_per_pose_m: np.ndarray
     are_per_pose_deg: np.ndarray
     aligned_estimate: Trajectory
+    alignment_conditioning: float = float("nan")
+
+    @property
+    def poorly_conditioned(self) -> bool:
+        """A position-only alignment on a nearly straight path (rotation about it unconstrained)."""
+        return self.alignment != "none" and not self.alignment_conditioning >= POORLY_CONDITIONED
 
     def to_dict(self) -> dict:
         """The figures for reports (``ate_rmse_m``, ``are_rmse_deg``, statistics, alignment)."""
@@ -99,6 +110,7 @@ class TrajectoryErrors:
             "ate_m": asdict(self.ate_m),
             "are_deg": asdict(self.are_deg),
             "T_gt_est": self.T_gt_est.tolist(),
+            "alignment_conditioning": self.alignment_conditioning,
         }
 
 
@@ -193,9 +205,15 @@ def trajectory_errors(
     T = np.eye(4)
     scale = 1.0
     if alignment != "none":
-        R, t, scale = evo_geometry.umeyama_alignment(
-            est.positions.T, gt.positions.T, with_scale=alignment == "sim3"
-        )
+        try:
+            R, t, scale = evo_geometry.umeyama_alignment(
+                est.positions.T, gt.positions.T, with_scale=alignment == "sim3"
+            )
+        except evo_geometry.GeometryException as exc:
+            raise InputError(
+                f"{alignment} alignment is undetermined: the {i_est.size} positions lie on a line (or a "
+                "point); evaluate with alignment 'none' (--alignment none)"
+            ) from exc
         T[:3, :3], T[:3, 3] = scale * R, t
     aligned = est.T_world_body.copy()
     aligned[:, :3, 3] = est.positions @ T[:3, :3].T + T[:3, 3]
@@ -220,4 +238,11 @@ def trajectory_errors(
         ate_per_pose_m=ate,
         are_per_pose_deg=are,
         aligned_estimate=aligned_est,
+        alignment_conditioning=_conditioning(gt.positions),
     )
+
+
+def _conditioning(positions: np.ndarray) -> float:
+    """sigma_2 / sigma_1 of the centred (N, 3) positions (0: collinear or a single point)."""
+    s = np.linalg.svd(positions - positions.mean(axis=0), compute_uv=False)
+    return float(s[1] / s[0]) if s[0] > 0 else 0.0

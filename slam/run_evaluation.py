@@ -90,6 +90,7 @@ def reevaluate_run(run_dir: Path, alignment: str | None = None) -> tuple[dict, T
         return tracking_report(name, mode, cameras, original["map_source"], errors, unaligned), errors, gt
     window_us = tuple(original["tracking"]["window_us"])
     errors = trajectory_errors(estimate, gt, alignment=alignment, window_us=window_us)
-    report = build_report(name, mode, cameras, window_depth(run_dir / WINDOWS), errors, {})
+    unaligned = trajectory_errors(estimate, gt, alignment="none", window_us=window_us)
+    report = build_report(name, mode, cameras, window_depth(run_dir / WINDOWS), errors, unaligned, {})
     report["tracking"]["window_us"] = list(window_us)
     return report, errors, gt

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from evaluation.depth_metrics import DepthMetrics
-from evaluation.trajectory_metrics import TrajectoryErrors
+from evaluation.trajectory_metrics import POORLY_CONDITIONED, TrajectoryErrors
 from slam.reprojection import REPORT_FIELDS, PoseSourceDepth
 
 REPORT_VERSION = 1
@@ -20,6 +20,7 @@ def build_report(
     cameras: str,
     depth: PoseSourceDepth,
     errors: TrajectoryErrors,
+    unaligned: TrajectoryErrors,
     timings_s: dict[str, float],
 ) -> dict:
     """``report.json``.
@@ -28,7 +29,8 @@ def build_report(
 
         version, sequence, mode, cameras
         tracking: {ate_rmse_m, are_rmse_deg, alignment, scale, num_pairs, ate_m: {...}, are_deg: {...},
-                   T_gt_est, window_us: [first, last window]}
+                   T_gt_est, alignment_conditioning, unaligned: {ate_rmse_m, are_rmse_deg},
+                   window_us: [first, last window]}
                   (of the poses that rebuilt the DSIs, against ground truth, over the windows' span)
         depth: {<pose source>: {<method>: {<filter>: {mae_m, median_ae_m, bad_pix_pct, n_points}}},
                 relative_change: {<pose source>: {<method>: {<filter>: {same keys, relative}}}}}
@@ -47,11 +49,30 @@ def build_report(
         "sequence": sequence_name,
         "mode": mode,
         "cameras": cameras,
-        "tracking": errors.to_dict(),
+        "tracking": {**errors.to_dict(), "unaligned": _unaligned(unaligned)},
         "depth": short,
         "depth_full": {k: v for k, v in full.items() if k != "relative_change"},
         "timing_s": timings_s,
     }
+
+
+def _unaligned(errors: TrajectoryErrors) -> dict:
+    return {"ate_rmse_m": errors.ate_m.rmse, "are_rmse_deg": errors.are_deg.rmse}
+
+
+def _errors_text(t: dict) -> str:
+    """ATE / ARE with their alignment, the unaligned figures, and a warning for a loose alignment."""
+    text = (
+        f"ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° ({t['alignment']} alignment, "
+        f"{t['num_pairs']} poses); unaligned ATE RMSE {t['unaligned']['ate_rmse_m']:.4f} m, ARE RMSE "
+        f"{t['unaligned']['are_rmse_deg']:.3f}°."
+    )
+    if t["alignment"] != "none" and not t.get("alignment_conditioning", 1.0) >= POORLY_CONDITIONED:
+        text += (
+            f" The evaluated path is nearly straight (σ2/σ1 = {t['alignment_conditioning']:.3f}): the "
+            "position-only alignment leaves the rotation about it free, so read the unaligned ARE."
+        )
+    return text
 
 
 def report_markdown(report: dict) -> str:
@@ -60,8 +81,7 @@ def report_markdown(report: dict) -> str:
     lines = [
         f"# {report['sequence']}: {report['mode']} ({report['cameras']})",
         "",
-        f"Poses that rebuilt the DSIs: ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° "
-        f"({t['alignment']} alignment, {t['num_pairs']} poses).",
+        f"Poses that rebuilt the DSIs: {_errors_text(t)}",
         "",
         "| Poses | Method | Pixels | Mean Err [m] | Median Err [m] | bad-pix [%] | #Points | Δ Mean "
         "| Δ Median |",
@@ -103,12 +123,13 @@ def tracking_report(
 
         version, sequence, mode, cameras, map_source
         tracking: {ate_rmse_m, are_rmse_deg, alignment, scale, num_pairs, ate_m, are_deg, T_gt_est,
-                   unaligned: {ate_rmse_m, are_rmse_deg},
+                   alignment_conditioning, unaligned: {ate_rmse_m, are_rmse_deg},
                    frames, lost, relocalizations, realtime_factor, tracking_s, mapping_s[, keyframes]}
         timing_s: {total, tracking, mapping}
 
     The run starts at the GT pose, so the unaligned errors are meaningful too; on a nearly straight
-    drive a position-only alignment barely constrains the roll about the driving direction.
+    drive a position-only alignment barely constrains the roll about the driving direction
+    (``alignment_conditioning``, see :class:`evaluation.trajectory_metrics.TrajectoryErrors`).
     """
     return {
         "version": REPORT_VERSION,
@@ -116,22 +137,15 @@ def tracking_report(
         "mode": mode,
         "cameras": cameras,
         "map_source": map_source,
-        "tracking": {
-            **errors.to_dict(),
-            "unaligned": {"ate_rmse_m": unaligned.ate_m.rmse, "are_rmse_deg": unaligned.are_deg.rmse},
-        },
+        "tracking": {**errors.to_dict(), "unaligned": _unaligned(unaligned)},
     }
 
 
 def tracking_markdown(report: dict) -> str:
     """report.md of an offline / online run."""
     t, r = report["tracking"], report
-    text = (
-        f"# {r['sequence']}: {r['mode']} tracking ({r['cameras']}, {r['map_source']} maps)\n\n"
-        f"ATE RMSE {t['ate_rmse_m']:.4f} m, ARE RMSE {t['are_rmse_deg']:.3f}° ({t['alignment']} alignment, "
-        f"{t['num_pairs']} poses); unaligned ATE RMSE {t['unaligned']['ate_rmse_m']:.4f} m, ARE RMSE "
-        f"{t['unaligned']['are_rmse_deg']:.3f}°."
-    )
+    title = f"# {r['sequence']}: {r['mode']} tracking ({r['cameras']}, {r['map_source']} maps)"
+    text = f"{title}\n\n{_errors_text(t)}"
     if "frames" in t:
         text += f" {t['lost']} of {t['frames']} frames LOST; real-time factor {t['realtime_factor']:.2f}."
     return text + "\n\n![trajectory](trajectory_top_view.png)\n\n![errors](trajectory_errors.png)\n"

@@ -371,6 +371,7 @@ class RerunObserver(NullObserver):
         self._camera_hw: dict[str, tuple[int, int]] = {}
         self._n_events: dict[str, int] = {}
         self._n_poses = 0
+        self._last_pose_t_us = -(2**63)
         self._estimate: list[np.ndarray] = []
         # Poses waiting to be sent as columns (Decimation.pose_batch)
         self._pose_t_us: list[int] = []
@@ -551,6 +552,7 @@ class RerunObserver(NullObserver):
                 return
             T_world_left = np.asarray(update.T_world_cam, dtype=np.float64)
             n = self._n_poses
+            self._last_pose_t_us = max(self._last_pose_t_us, int(update.t_us))
             self._pose_t_us.append(int(update.t_us))
             self._pose_T.append(T_world_left)
             for key, value in update.diagnostics.items():
@@ -676,13 +678,17 @@ class RerunObserver(NullObserver):
             )
 
     def on_finish(self, estimate: Trajectory | None, report: dict) -> None:
-        """The final estimate at its end time, the report as a static document; then close the stream."""
+        """The final estimate, the report as a static document; then close the stream.
+
+        The estimate is logged at its end time, or at the last pose when later (LOST frames after the
+        estimate's end), so that the end of the timeline shows it rather than the growing strip.
+        """
         rr = self._rr
         with self._lock:
             if self._closed:
                 return
             if estimate is not None and len(estimate):
-                self._set_time(int(estimate.end_us))
+                self._set_time(max(int(estimate.end_us), self._last_pose_t_us))
                 self._log_estimate(estimate.positions.astype(np.float32))
             if report:
                 text = "```json\n" + json.dumps(report, indent=2, default=str) + "\n```"

@@ -38,6 +38,7 @@ from core.errors import ConfigError, SlamError
 from evaluation.trajectory_metrics import trajectory_errors
 from evaluation.trajectory_plots import plot_errors_over_time, plot_top_view
 from geometry.trajectory import Trajectory
+from mapping.derdnet.inference import thread_limit
 from sequences.registry import DEFAULT_SEQUENCE, open_sequence
 from sequences.tum import read_tum, write_tum
 from slam.cli.common import default_run_dir, require_new_output_dir, run_cli
@@ -233,7 +234,7 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
     map_poses = read_tum(args.map_poses) if args.map_poses is not None else None
     alignment = args.alignment or ("sim3" if args.monocular else "se3")
     time_range = None if args.time_range is None else tuple(round(t * 1e6) for t in args.time_range)
-    with run_folder(out):
+    with run_folder(out), thread_limit(args.threads):
         write_resolved(out / "config.yaml", _parser(), args)
         (out / "trajectories").mkdir()
         write_tum(out / "trajectories" / "gt.tum", seq.trajectory)
@@ -275,11 +276,12 @@ def _finish_reprojection(args, seq, out: Path, weights, tracking, map_poses, ali
     windows = depth.comparisons["tracked"].windows_us
     window_us = (windows[0], windows[-1])
     errors = trajectory_errors(map_poses, seq.trajectory, alignment=alignment, window_us=window_us)
+    unaligned = trajectory_errors(map_poses, seq.trajectory, alignment="none", window_us=window_us)
     timings = {}
     for source, comparison in depth.comparisons.items():
         for stage, seconds in comparison.timings_s.items():
             timings[f"{source}.{stage}"] = seconds
-    report = build_report(seq.name, args.mode, _cameras(args), depth, errors, timings)
+    report = build_report(seq.name, args.mode, _cameras(args), depth, errors, unaligned, timings)
     report["tracking"]["window_us"] = list(window_us)
     report["tracking"].update(_tracking_summary(tracking))
     if tracking is not None:

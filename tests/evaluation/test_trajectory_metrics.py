@@ -121,3 +121,20 @@ def test_report_figures_are_written(tmp_path):
     ):
         image = cv2.imread(str(path))
         assert image is not None and image.shape[0] > 300 and image.std() > 10  # a drawn figure, not blank
+
+
+def test_alignment_conditioning_flags_a_straight_path():
+    t = np.arange(50, dtype=np.int64) * 10_000
+    straight = np.tile(np.eye(4), (50, 1, 1))
+    straight[:, 0, 3] = 0.1 * np.arange(50)
+    with pytest.raises(InputError, match="lie on a line"):
+        trajectory_errors(Trajectory(t, straight), Trajectory(t, straight), alignment="se3")
+    straight[:, 1, 3] = 1e-4 * np.sin(np.arange(50))  # 0.1 mm of sway on a 5 m drive
+    errors = trajectory_errors(Trajectory(t, straight), Trajectory(t, straight), alignment="se3")
+    assert errors.alignment_conditioning < 1e-3 and errors.poorly_conditioned
+    curve = straight.copy()
+    curve[:, 1, 3] = 0.02 * np.arange(50) ** 1.5  # a bend: sigma_2 / sigma_1 well above the threshold
+    errors = trajectory_errors(Trajectory(t, curve), Trajectory(t, curve), alignment="se3")
+    assert errors.alignment_conditioning > 0.05 and not errors.poorly_conditioned
+    unaligned = trajectory_errors(Trajectory(t, straight), Trajectory(t, straight), alignment="none")
+    assert not unaligned.poorly_conditioned  # nothing was aligned

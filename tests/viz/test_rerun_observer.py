@@ -232,3 +232,27 @@ def test_grpc_url_forms():
     assert grpc_url("10.0.0.2:9000") == "rerun+http://10.0.0.2:9000/proxy"
     assert grpc_url("9001") == "rerun+http://127.0.0.1:9001/proxy"
     assert grpc_url("rerun+http://h:1/proxy") == "rerun+http://h:1/proxy"
+
+
+def test_final_estimate_is_shown_at_the_end_of_a_lost_tail(tmp_path):
+    """Frames LOST after the estimate's last pose must not leave the growing strip (with their
+    predictions) as what the end of the timeline shows."""
+    import rerun as rr
+
+    from geometry.trajectory import Trajectory
+
+    rec = rr.RecordingStream("lost")
+    rec.save(tmp_path / "lost.rrd")
+    obs = RerunObserver(rec)
+    n, n_ok = 30, 10
+    t_us = 1_000_000 + 10_000 * np.arange(n, dtype=np.int64)
+    positions = np.zeros((n, 3))
+    positions[:, 0] = 0.1 * np.arange(n)
+    T = make_pose(np.repeat(np.eye(3)[None], n, axis=0), positions)
+    for i in range(n):
+        obs.on_pose(PoseUpdate(t_us=int(t_us[i]), T_world_cam=T[i], status="ok" if i < n_ok else "lost"))
+    obs.on_finish(Trajectory(t_us[:n_ok], T[:n_ok]), {})
+    rrd = read_rrd(tmp_path / "lost.rrd")
+    t_ns, strips = column(rrd["/world/trajectory/estimate"], "LineStrips3D:strips")
+    assert t_ns[-1] == t_us[-1] * 1000
+    np.testing.assert_allclose(np.array(strips[-1][0]), T[:n_ok, :3, 3], atol=1e-6)
