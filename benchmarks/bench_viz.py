@@ -30,7 +30,10 @@ noisy on a shared machine: read the per-repeat times printed beside the medians.
 The last line is one JSON object.
 
 Usage: python benchmarks/bench_viz.py [--repeats 5] [--keyframe-step-s 2.7] [--pose-step-s 0.01]
-           [--loop-sequence synthetic_street_tiny] [--loop-repeats 3]
+           [--loop-sequence synthetic_street_tiny] [--loop-repeats 3] [--loop-time-range T0 T1]
+
+A DSEC-size loop: ``--loop-sequence synthetic_street --loop-time-range 1 3`` (640 x 480, about a
+minute per run).
 """
 
 from __future__ import annotations
@@ -120,10 +123,11 @@ def loop_once(sequence, config: OfflineTrackingConfig, rrd: Path | None) -> tupl
     return seconds, result.duration_s, size, len(result.results)
 
 
-def measured_loop(name: str, repeats: int) -> dict:
+def measured_loop(name: str, repeats: int, time_range_s: tuple[float, float] | None = None) -> dict:
     """Median wall time of the offline loop without and with the recorder (module docstring)."""
     sequence = open_sequence(name, progress=False)
-    config = OfflineTrackingConfig(map_source="argmax")
+    t0, t1 = (None, None) if time_range_s is None else (round(t * 1e6) for t in time_range_s)
+    config = OfflineTrackingConfig(map_source="argmax", t0_us=t0, t1_us=t1)
     null_s, rerun_s, rates = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         loop_once(sequence, config, None)  # warm-up: numba compilation
@@ -143,7 +147,7 @@ def measured_loop(name: str, repeats: int) -> dict:
         "sequence": sequence.name,
         "resolution": f"{w}x{h}",
         "span_s": span_s,
-        "keyframes": len(WindowDsiBuilder(sequence, config.dsi).reference_times()),
+        "keyframes": len(WindowDsiBuilder(sequence, config.dsi).reference_times(config.t0_us, config.t1_us)),
         "poses": poses,
         "null_s": null_s,
         "rerun_s": rerun_s,
@@ -165,6 +169,9 @@ def main() -> None:
         help="registered sequence or DSEC-layout folder of the measured loop",
     )
     parser.add_argument("--loop-repeats", type=int, default=3)
+    parser.add_argument(
+        "--loop-time-range", nargs=2, type=float, metavar=("T0", "T1"), help="[s] of the loop's sequence"
+    )
     args = parser.parse_args()
     if args.repeats < 1 or args.loop_repeats < 1:
         parser.error("--repeats and --loop-repeats must be >= 1")
@@ -246,7 +253,7 @@ def main() -> None:
     )
     loop_s = RATES["keyframe"] * args.keyframe_step_s + RATES["pose"] * args.pose_step_s
     projected_mb = RUN_S * sum(RATES[key] * sizes[key] for key in RATES) / 1e6
-    loop = measured_loop(args.loop_sequence, args.loop_repeats)
+    loop = measured_loop(args.loop_sequence, args.loop_repeats, args.loop_time_range)
     print(
         f"per keyframe {t_kf * 1e3:.1f} ms ({sizes['keyframe'] / 1e3:.0f} kB), "
         f"per pose {t_pose * 1e6:.0f} µs "

@@ -142,6 +142,20 @@ def ensure_synthetic_spec(spec: SyntheticSequenceSpec, name: str, *, progress: b
     return path
 
 
+def dsec_layout_help(drive: str) -> str:
+    """Where each DSEC download of ``drive`` goes under the data root, and what the poses must be."""
+    return (
+        f"Unpack DSEC's {drive} downloads under the data root as:\n"
+        f"  {drive}/events/left/events.h5          <- {drive}_events_left.zip\n"
+        f"  {drive}/events/right/events.h5         <- {drive}_events_right.zip\n"
+        f"  {drive}/calibration/cam_to_cam.yaml    <- {drive}_calibration.zip (with cam_to_lidar.yaml)\n"
+        f"  {drive}/disparity/event/NNNNNN.png     <- {drive}_disparity_event.zip\n"
+        f"  {drive}/disparity/timestamps.txt       <- {drive}_disparity_timestamps.txt\n"
+        "and give the poses with --poses: a LiDAR-IMU odometry .bag (T_world_lidar; needs "
+        "cam_to_lidar.yaml) or a TUM file of the left camera on the event clock."
+    )
+
+
 def _data_root(data_root: str | Path | None, env: str, name: str) -> Path:
     root = data_root if data_root is not None else os.environ.get(env)
     if not root:
@@ -178,7 +192,7 @@ def open_sequence(
         root = _data_root(data_root, "DSEC_ROOT", name)
         folder = root / DSEC_DRIVES[name]
         if not folder.is_dir():
-            raise InputError(f"{folder} not found: unpack DSEC's {DSEC_DRIVES[name]} downloads there")
+            raise InputError(f"{folder} not found. {dsec_layout_help(DSEC_DRIVES[name])}")
         return open_dsec_sequence(folder, poses=poses, name=name)
     if name in MVSEC_SEQUENCES:
         from sequences.mvsec.sequence import open_mvsec_sequence

@@ -111,6 +111,20 @@ def test_unknown_and_real_sequences_explain_what_to_do(monkeypatch):
         registry.open_sequence("zurich_city_04a")
 
 
+def test_missing_dsec_drive_lists_the_expected_files(tmp_path):
+    with pytest.raises(InputError) as info:
+        registry.open_sequence("zurich_city_04a", data_root=tmp_path)
+    message = str(info.value)
+    for expected in (
+        "zurich_city_04_a/events/left/events.h5",
+        "zurich_city_04_a/events/right/events.h5",
+        "zurich_city_04_a/calibration/cam_to_cam.yaml",
+        "zurich_city_04_a_disparity_event.zip",
+        "--poses",
+    ):
+        assert expected in message
+
+
 def test_dsi_camera_of_the_spec_is_scaled(tiny_root):
     rig = rig_for(TINY)
     cam = dsi_virtual_camera(rig.virtual_P, rig.left.resolution_wh)
