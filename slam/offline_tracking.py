@@ -124,11 +124,15 @@ class OfflineTrackingConfig:
         tracker: tracker parameters; None takes ``TrackerConfig.for_resolution``.
         t0_us, t1_us: restrict the range (absolute µs); None = the whole sequence.
         use_right: stack right-camera residuals.
-        relocalize: (off by default) when the tracker is LOST at a new keyframe, restart it at its reference
-            view with its own velocity estimate, instead of staying lost; counted in
-            ``OfflineTrackingResult.relocalizations``. In offline mode the keyframe pose is a GT
-            pose, so this re-initialises from GT: report the count with the errors. Without it the
-            tracker does not recover from a loss (no relocaliser yet).
+        relocalize: (on by default) the tracker's relocaliser (``TrackerConfig.relocalize``, which this
+            sets, overriding ``tracker``'s): after ``relocalize_after`` consecutive LOST frames it searches
+            pose hypotheses around its prediction against the current local map, without ground
+            truth (:mod:`tracking.relocalize`); recoveries are counted in
+            ``OfflineTrackingResult.relocalizations``.
+        gt_restart: (off by default) when the tracker is LOST at a new keyframe, restart it at the
+            keyframe's reference view with its own velocity estimate. In offline mode the keyframe pose
+            is a GT pose, so this re-initialises from GT: counted separately in
+            ``OfflineTrackingResult.gt_restarts``; report the count with the errors.
         gt_mask_half_window_us: ``gt`` maps keep GT depth where events of ±this window fall.
         dsi: DSI parameters for ``argmax`` (monocular DSIs are cheaper; default stereo as the paper).
     """
@@ -142,7 +146,8 @@ class OfflineTrackingConfig:
     t0_us: int | None = None
     t1_us: int | None = None
     use_right: bool = False
-    relocalize: bool = False
+    relocalize: bool = True
+    gt_restart: bool = False
     gt_mask_half_window_us: int = 10_000
     dsi: DsiConfig = field(default_factory=DsiConfig)
 
@@ -164,6 +169,10 @@ class OfflineTrackingResult:
             prediction), so dropping frames cannot flatter the figures.
         tracking_s: wall-clock seconds spent in the tracker; mapping_s: building keyframes.
         duration_s: the tracked span of the sequence [s].
+        relocalizations: recoveries by the tracker's relocaliser (no ground truth involved).
+        gt_restarts: restarts at a keyframe's GT pose (``OfflineTrackingConfig.gt_restart``).
+        relocalize_attempts, relocalize_s: relocalisation attempts (successful or not) and the
+            wall-clock seconds they took (part of ``tracking_s``).
     """
 
     results: list[TrackResult]
@@ -174,6 +183,9 @@ class OfflineTrackingResult:
     mapping_s: float
     duration_s: float
     relocalizations: int = 0
+    gt_restarts: int = 0
+    relocalize_attempts: int = 0
+    relocalize_s: float = 0.0
 
     @property
     def t_us(self) -> np.ndarray:
@@ -216,6 +228,7 @@ def run_offline_tracking(
     )
     camera = tracking_camera(sequence)
     tcfg = config.tracker or TrackerConfig.for_resolution(camera.resolution_wh, use_right=config.use_right)
+    tcfg = replace(tcfg, relocalize=config.relocalize)
     rig = sequence.rig
     left_table = rig.cameras["left"].undistortion_table(rig.virtual_P)
     right = None
@@ -249,7 +262,7 @@ def run_offline_tracking(
     )
     results: list[TrackResult] = []
     tracking_s = mapping_s = 0.0
-    relocalizations = 0
+    gt_restarts = 0
     msg = tracker.reset(*gt_start(sequence, int(key_times[0])))
     if msg:
         raise InputError(f"the first GT pose is unusable: {msg}")
@@ -278,9 +291,9 @@ def run_offline_tracking(
                 keyframe_view(index, t_key, fused, kf.depth, sequence, config.map_source, "gt")
             )
         observer.on_local_map(t_key, local_map.points, local_map.weights)
-        if config.relocalize and results and not results[-1].ok and results[-1].reason != "too_few_events":
+        if config.gt_restart and results and not results[-1].ok and results[-1].reason != "too_few_events":
             tracker.reset(kf.T_world_rv, t_key, tracker.velocity)
-            relocalizations += 1
+            gt_restarts += 1
         mapping_s += time.perf_counter() - start
         events = sequence.events["left"].read(t_key, t_end)
         n_before = len(results)
@@ -305,8 +318,10 @@ def run_offline_tracking(
         errors_unaligned = tracking_errors(sequence, ok, "none")
     duration_s = (t1 - int(key_times[0])) * 1e-6
     return OfflineTrackingResult(
-        results, errors, errors_unaligned, errors_all, tracking_s, mapping_s, duration_s, relocalizations
-    )
+        results, errors, errors_unaligned, errors_all, tracking_s, mapping_s, duration_s,
+        relocalizations=tracker.relocalizations, gt_restarts=gt_restarts,
+        relocalize_attempts=tracker.relocalize_attempts, relocalize_s=tracker.relocalize_time_s,
+    )  # fmt: skip
 
 
 def reprojection_rms_px(

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence as SequenceOf
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -50,6 +50,11 @@ class OnlineConfig:
         t0_us, t1_us: restrict the range (absolute µs); None = the whole sequence.
         dsi: DSI parameters.
         tracker: tracker parameters; None takes ``TrackerConfig.for_resolution``.
+        relocalize: (on by default) the tracker's relocaliser (``TrackerConfig.relocalize``, which this
+            sets, overriding ``tracker``'s): after a few consecutive LOST frames the tracker searches
+            pose hypotheses around its prediction against the current local map
+            (:mod:`tracking.relocalize`); no keyframe is made while the track is lost, so mapping
+            resumes once it recovers. Online runs never restart from ground truth.
     """
 
     map_source: Literal["derdnet", "argmax"] = "derdnet"
@@ -63,6 +68,7 @@ class OnlineConfig:
     t1_us: int | None = None
     dsi: DsiConfig = field(default_factory=DsiConfig)
     tracker: TrackerConfig | None = None
+    relocalize: bool = True
 
     def __post_init__(self) -> None:
         if self.map_source not in ("derdnet", "argmax"):
@@ -82,6 +88,11 @@ class OnlineResult:
         errors_unaligned: the same without alignment (the run starts at the GT pose).
         tracking_s, mapping_s: wall-clock seconds in the tracker and in building keyframes.
         duration_s: the tracked span [s].
+        relocalizations: recoveries by the tracker's relocaliser.
+        gt_restarts: always 0 (online runs never restart from ground truth; the field matches
+            ``OfflineTrackingResult``).
+        relocalize_attempts, relocalize_s: relocalisation attempts (successful or not) and their
+            wall-clock seconds (part of ``tracking_s``).
     """
 
     results: list[TrackResult]
@@ -91,7 +102,10 @@ class OnlineResult:
     tracking_s: float
     mapping_s: float
     duration_s: float
-    relocalizations: int = 0  # online runs never restart from ground truth
+    relocalizations: int = 0
+    gt_restarts: int = 0
+    relocalize_attempts: int = 0
+    relocalize_s: float = 0.0
 
     @property
     def num_lost(self) -> int:
@@ -122,10 +136,11 @@ def run_online(
         raise ConfigError("map_source='derdnet' needs the DERD-Net ensemble (derdnet=...)")
     camera = tracking_camera(sequence)
     rig = sequence.rig
+    tcfg = config.tracker or TrackerConfig.for_resolution(camera.resolution_wh)
     tracker = EdgeTracker(
         camera,
         rig.cameras["left"].undistortion_table(rig.virtual_P),
-        config.tracker or TrackerConfig.for_resolution(camera.resolution_wh),
+        replace(tcfg, relocalize=config.relocalize),
     )
     gt_builder = WindowDsiBuilder(sequence, config.dsi)
     s0, s1 = sequence.time_range_us
@@ -213,5 +228,7 @@ def run_online(
     if len(ok) >= 3:
         errors, errors_unaligned = tracking_errors(sequence, ok, "se3"), tracking_errors(sequence, ok, "none")
     return OnlineResult(
-        results, keyframes, errors, errors_unaligned, tracking_s, mapping_s, (previous - t_first) * 1e-6
-    )
+        results, keyframes, errors, errors_unaligned, tracking_s, mapping_s, (previous - t_first) * 1e-6,
+        relocalizations=tracker.relocalizations, relocalize_attempts=tracker.relocalize_attempts,
+        relocalize_s=tracker.relocalize_time_s,
+    )  # fmt: skip

@@ -124,7 +124,8 @@ def tracking_report(
         version, sequence, mode, cameras, map_source
         tracking: {ate_rmse_m, are_rmse_deg, alignment, scale, num_pairs, ate_m, are_deg, T_gt_est,
                    alignment_conditioning, unaligned: {ate_rmse_m, are_rmse_deg},
-                   frames, lost, relocalizations, realtime_factor, tracking_s, mapping_s[, keyframes]}
+                   frames, lost, relocalizations, relocalize_attempts, relocalize_s, realtime_factor,
+                   tracking_s, mapping_s[, keyframes]}
         timing_s: {total, tracking, mapping}
 
     The run starts at the GT pose, so the unaligned errors are meaningful too; on a nearly straight

@@ -3,6 +3,7 @@
 
 from tracking.align import AlignConfig, AlignResult, Stage, View
 from tracking.event_image import blur_normalised, event_image, splat_bilinear, undistort_events
+from tracking.relocalize import RelocalizerConfig
 from tracking.robust import robust_loss, robust_weights
 from tracking.template import Template, build_template, render_occupancy
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult, TrackStatus
@@ -11,6 +12,7 @@ __all__ = [
     "AlignConfig",
     "AlignResult",
     "EdgeTracker",
+    "RelocalizerConfig",
     "Stage",
     "Template",
     "TrackResult",

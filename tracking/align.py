@@ -340,6 +340,15 @@ class _Problem:
         return float(np.mean(robust_loss(r, self.c.robust, self.c.robust_scale, gate))) if len(r) else 0.0
 
 
+def stage_cost(
+    template: Template, views: list[View], T_cr: np.ndarray, config: AlignConfig
+) -> tuple[float, int]:
+    """Mean robust cost of one stage's residuals at ``T_cr`` without iterating, and the number of
+    residuals inside their view."""
+    ev = _Problem(template, views, config).evaluate(np.asarray(T_cr, np.float64))
+    return ev.cost, ev.inside
+
+
 def _prior_deviation(T: np.ndarray, prior: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
     if prior is None:
         return np.zeros(6)

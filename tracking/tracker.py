@@ -18,6 +18,12 @@ The reference is re-rendered at the latest good pose when the map changes, every
 Nothing raises on bad data: no map in view, too few events, a degenerate scene, a non-finite or
 non-rigid pose all give a ``TrackResult`` with ``status = LOST``, a ``reason`` code and a message;
 the reported pose is then the (finite) prediction.
+
+Recovery (``relocalize``, off by default): after ``relocalize_after`` consecutive LOST frames (frames
+with too few events do not count), the tracker searches pose hypotheses around its prediction on the
+current frame against the current map (:mod:`tracking.relocalize`) and continues from the best one
+if it passes the health checks; that frame's result is OK with ``relocalized`` set, and
+``EdgeTracker.relocalizations`` counts the recoveries.
 """
 
 from __future__ import annotations
@@ -33,8 +39,9 @@ from events.event_array import EventArray
 from geometry.camera import PinholeCamera, UndistortionTable
 from geometry.se3 import check_rigid, inverse, log_se3
 from geometry.so3 import project_to_so3
-from tracking.align import AlignConfig, AlignResult, View, align, exp_se3_fast
+from tracking.align import AlignConfig, AlignResult, Stage, View, align, exp_se3_fast, stage_cost
 from tracking.event_image import event_image, undistort_events
+from tracking.relocalize import RelocalizerConfig, distinct_best, pose_distance, pose_hypotheses, rival
 from tracking.template import Template, build_template, nearest_depth, points_in_reference, render_occupancy
 
 
@@ -83,6 +90,10 @@ class TrackerConfig:
         use_right: also stack residuals from the right camera when its events are given.
         refine_passes: re-render the template at the estimate and re-align the finest stage this often
             (0: off; no measurable gain on the synthetic street, and each pass costs a render).
+        relocalize: search for the pose again after ``relocalize_after`` consecutive LOST frames
+            (reasons other than too_few_events), see :mod:`tracking.relocalize`; off by default.
+        relocalize_after: consecutive LOST frames, the current one included, before the first attempt.
+        relocalizer: the hypothesis search.
     """
 
     events_per_frame: int = 50_000
@@ -110,10 +121,15 @@ class TrackerConfig:
     max_jump_deg: float = 2.0
     use_right: bool = False
     refine_passes: int = 0
+    relocalize: bool = False
+    relocalize_after: int = 2
+    relocalizer: RelocalizerConfig = field(default_factory=RelocalizerConfig)
 
     def __post_init__(self) -> None:
         if self.events_per_frame < 1 or self.min_events < 1:
             raise ConfigError("events_per_frame and min_events must be >= 1")
+        if self.relocalize_after < 1:
+            raise ConfigError(f"relocalize_after must be >= 1, got {self.relocalize_after}")
         if self.events_per_reference < 0 or self.reference_margin < 0:
             raise ConfigError("events_per_reference and reference_margin must be >= 0")
 
@@ -148,7 +164,11 @@ class TrackResult:
         condition: condition number of the depth-scaled GN matrix.
         reference_refreshed: the template was re-rendered for this frame.
         T_world_pred: (4, 4) the constant-velocity prediction the frame started from.
-        time_s: wall-clock seconds spent on the frame.
+        time_s: wall-clock seconds spent on the frame (a relocalisation attempt included).
+        relocalized: the pose was recovered by the relocaliser on this frame (status OK; ``message``
+            says after how many LOST frames and at which cost).
+        relocalize_attempted: the relocaliser ran on this frame (when it failed, the status stays LOST
+            with the frame's own reason and ``message`` adds why no hypothesis was accepted).
     """
 
     t_us: int
@@ -170,6 +190,8 @@ class TrackResult:
     reference_refreshed: bool = False
     time_s: float = 0.0
     T_world_pred: np.ndarray | None = None
+    relocalized: bool = False
+    relocalize_attempted: bool = False
 
     @property
     def ok(self) -> bool:
@@ -239,6 +261,11 @@ class EdgeTracker:
         self.config = config or TrackerConfig()
         self.right = right
         self.ref_camera = reference_camera(camera, self.config.reference_margin, self.config.reference_scale)
+        self.relocalize_camera = reference_camera(
+            camera,
+            max(self.config.reference_margin, self.config.relocalizer.margin),
+            self.config.reference_scale,
+        )
         self._points_world = np.empty((0, 3))
         self._map_version = 0
         self._ref_map_version = -1
@@ -249,6 +276,11 @@ class EdgeTracker:
         self._history: list[tuple[int, np.ndarray]] = []
         self._buffer: list[EventArray] = []
         self._buffered = 0
+        self._lost_streak = 0
+        self._relocalizations = 0
+        self._relocalize_attempts = 0
+        self._relocalize_time_s = 0.0
+        self._quality: list[tuple[float, float]] = []  # (correlation, overlap) of recent OK frames
 
     # --- state -------------------------------------------------------------------------------------
     @property
@@ -263,6 +295,26 @@ class EdgeTracker:
     @property
     def reference(self) -> Reference | None:
         return self._reference
+
+    @property
+    def relocalizations(self) -> int:
+        """Recoveries by the relocaliser since construction (resets do not clear it)."""
+        return self._relocalizations
+
+    @property
+    def relocalize_attempts(self) -> int:
+        """Relocalisation attempts since construction, successful or not."""
+        return self._relocalize_attempts
+
+    @property
+    def relocalize_time_s(self) -> float:
+        """Wall-clock seconds spent in relocalisation attempts since construction."""
+        return self._relocalize_time_s
+
+    @property
+    def lost_streak(self) -> int:
+        """Consecutive LOST frames so far (frames with too few events neither count nor break it)."""
+        return self._lost_streak
 
     def set_map(self, points_world: np.ndarray) -> None:
         """Replace the map by points (N, 3) [m, world]; non-finite points are dropped.
@@ -305,6 +357,7 @@ class EdgeTracker:
         self._history = [(self._t_us - 10_000, T @ exp_se3_fast(-0.01 * v)), (self._t_us, T.copy())]
         self._reference = None
         self._buffer, self._buffered = [], 0
+        self._lost_streak = 0
         return ""
 
     # --- streaming ---------------------------------------------------------------------------------
@@ -323,8 +376,38 @@ class EdgeTracker:
         return out
 
     def track(self, events: EventArray, events_right: EventArray | None = None) -> TrackResult:
-        """Track one frame of left events (and, with ``use_right``, the right events of the same span)."""
+        """Track one frame of left events (and, with ``use_right``, the right events of the same span).
+
+        With ``relocalize``, a LOST frame that completes ``relocalize_after`` consecutive LOST frames
+        (or every ``relocalizer.interval``-th one after) is searched again by the relocaliser.
+        """
         start = time.perf_counter()
+        result, xy = self._track_frame(events, events_right, start)
+        if result.ok:
+            self._lost_streak = 0
+            self._record_quality(result)
+            return result
+        if result.reason in ("too_few_events", "not_initialized"):
+            return result
+        self._lost_streak += 1
+        cfg = self.config
+        extra = self._lost_streak - cfg.relocalize_after
+        if not cfg.relocalize or extra < 0 or extra % cfg.relocalizer.interval:
+            return result
+        result = self._relocalize(result, events, events_right, xy, start)
+        if result.ok:
+            self._record_quality(result)
+        return result
+
+    def _record_quality(self, result: TrackResult) -> None:
+        """Keep the correlation and overlap of the last good frames (the relocaliser's yardstick)."""
+        self._quality.append((result.correlation, result.overlap))
+        del self._quality[: max(0, len(self._quality) - self.config.relocalizer.quality_window)]
+
+    def _track_frame(
+        self, events: EventArray, events_right: EventArray | None, start: float
+    ) -> tuple[TrackResult, tuple[np.ndarray, np.ndarray | None] | None]:
+        """One frame from the prediction; also the undistorted events when they were computed."""
         cfg = self.config
         n_ev = len(events)
         t_us = int(np.median(events.t_us)) if n_ev else (self._t_us or 0)
@@ -333,7 +416,7 @@ class EdgeTracker:
                 t_us, np.eye(4), TrackStatus.LOST, "not_initialized",
                 "the tracker has no valid pose yet; call reset(T_world_cam, t_us) with a rigid pose",
                 num_events=n_ev,
-            )  # fmt: skip
+            ), None  # fmt: skip
         T_pred = self._predict(t_us)
 
         def lost(reason: str, message: str, **kw) -> TrackResult:
@@ -347,7 +430,7 @@ class EdgeTracker:
         if n_ev < cfg.min_events:
             return lost(
                 "too_few_events", f"{n_ev} events in the frame, fewer than min_events={cfg.min_events}"
-            )
+            ), None
         refreshed = self._maybe_refresh(T_pred)
         ref = self._reference
         if ref is None or ref.templates[-1].num_keypoints < cfg.min_keypoints:
@@ -357,7 +440,7 @@ class EdgeTracker:
                 f"no map in view: {k} template keypoints (map has {len(self._points_world)} points), fewer "
                 f"than min_keypoints={cfg.min_keypoints}",
                 num_keypoints=k,
-            )
+            ), None
         if ref.condition > cfg.max_condition:
             self._reference = None  # retry with a fresh reference next frame
             return lost(
@@ -366,8 +449,9 @@ class EdgeTracker:
                 f"{cfg.max_condition:g}), e.g. one plane seen head-on or parallel edges only",
                 num_keypoints=ref.templates[-1].num_keypoints,
                 condition=ref.condition,
-            )
-        views = self._views(events, events_right)
+            ), None
+        xy = self._undistort(events, events_right)
+        views = self._views(*xy, cfg.align.stages)
         T_cr_pred = inverse(T_pred) @ ref.T_world_ref
         prior = None
         if cfg.prior_sigma_m is not None and cfg.prior_sigma_deg is not None:
@@ -390,30 +474,160 @@ class EdgeTracker:
             prior = None if prior is None else (T_cr_pred, prior[1])
             res = align(ref.templates[-1:], views[-1:], np.eye(4), last, ref.median_depth_m, prior)
         ref.events_since += n_ev
-        kp = ref.templates[-1].num_keypoints
-        diag = {
-            "cost": res.cost,
-            "initial_cost": res.initial_cost,
-            "empty_cost": res.empty_cost,
-            "iterations": res.iterations,
-            "num_keypoints": kp,
-            "inliers": res.inliers,
-            "inlier_ratio": res.inliers / max(res.num_residuals, 1),
-            "overlap": res.overlap,
-            "correlation": res.correlation,
-            "condition": ref.condition,
-            "reference_refreshed": refreshed,
-        }
+        diag = _diagnostics(res, ref, refreshed)
         problem = self._health(res, T_cr_pred, ref)
         if problem is not None:
             self._reference = None  # re-render at the prediction next time
-            return lost(*problem, **diag)
+            return lost(*problem, **diag), xy
         T_new = _renormalised(ref.T_world_ref @ inverse(res.T_cr))
         self._update_velocity(T_new, t_us)
         self._T_world_cam, self._t_us = T_new, t_us
         return TrackResult(
             t_us, T_new.copy(), TrackStatus.OK, num_events=n_ev, time_s=time.perf_counter() - start,
             T_world_pred=T_pred.copy(), **diag,
+        ), xy  # fmt: skip
+
+    # --- relocalisation ----------------------------------------------------------------------------
+    def _relocalize(
+        self,
+        lost: TrackResult,
+        events: EventArray,
+        events_right: EventArray | None,
+        xy: tuple[np.ndarray, np.ndarray | None] | None,
+        start: float,
+    ) -> TrackResult:
+        """Search the hypotheses around the frame's prediction (and the last good pose); the recovered
+        result, or ``lost`` with the reason of the failure added to its message."""
+        cfg, rc = self.config, self.config.relocalizer
+        t_attempt = time.perf_counter()
+        self._relocalize_attempts += 1
+        T_pred = lost.T_world_pred
+        streak = self._lost_streak
+
+        def failed(why: str) -> TrackResult:
+            self._relocalize_time_s += time.perf_counter() - t_attempt
+            return replace(
+                lost,
+                message=f"{lost.message}; relocalisation failed ({streak} lost frames in a row): {why}",
+                relocalize_attempted=True,
+                time_s=time.perf_counter() - start,
+            )
+
+        stages = (*rc.screen_stages, *cfg.align.stages)
+        n_screen = len(rc.screen_stages)
+        caps = (
+            *(min(cfg.max_keypoints, rc.screen_keypoints) for _ in rc.screen_stages),
+            *(
+                max(cfg.max_keypoints >> (2 * st.level), min(cfg.max_keypoints, 5000))
+                for st in cfg.align.stages
+            ),
+        )
+        T_good = self._history[-1][1]
+        centres = [("prediction", T_pred, rc.max_hypotheses)]
+        screen = replace(cfg.align, stages=rc.screen_stages)
+        views = None
+        refs: list[Reference] = []
+        # screened starts: (pose T_world_cam, cost, reference index, alignment, T_cr of the centre)
+        screened: list[tuple[np.ndarray, float, int, AlignResult, np.ndarray]] = []
+        skipped = []
+        pred_ref: Reference | None = None
+        for name, T_centre, count in centres:
+            ref = self._render(T_centre, stages, self.relocalize_camera, caps)
+            kp = ref.templates[-1].num_keypoints
+            if name == "prediction" and rc.last_good_hypotheses:
+                # the last good pose becomes a second centre (visited by this loop) when it is distinct
+                dt_good, dr_good = pose_distance(T_pred, T_good)
+                if kp == 0 or dr_good >= rc.distinct_deg or dt_good >= rc.distinct_rel * ref.median_depth_m:
+                    centres.append(("last good pose", T_good, rc.last_good_hypotheses))
+            if kp < cfg.min_keypoints or ref.condition > cfg.max_condition:
+                skipped.append(f"{kp} map keypoints around the {name} (condition {ref.condition:.3g})")
+                continue
+            if name == "prediction":
+                pred_ref = ref
+            if views is None:
+                views = self._views(
+                    *(xy if xy is not None else self._undistort(events, events_right)), stages
+                )
+            refs.append(ref)
+            z = ref.median_depth_m
+            T_cr_centre = inverse(T_centre) @ ref.T_world_ref
+            for D in pose_hypotheses(rc, z)[:count]:
+                res = align(ref.templates[:n_screen], views[:n_screen], inverse(D) @ T_cr_centre, screen, z)
+                if res.finite and np.isfinite(res.cost):
+                    T = ref.T_world_ref @ inverse(res.T_cr)
+                    screened.append((T, res.cost, len(refs) - 1, res, T_cr_centre))
+        if not screened:
+            return failed("; ".join(skipped) or "no hypothesis gave a finite alignment")
+        z = refs[0].median_depth_m
+        picks = distinct_best([c[0] for c in screened], [c[1] for c in screened], rc.refine, z, rc)
+        healthy: list[tuple[AlignResult, Reference]] = []
+        problems = set()
+        for i in picks:
+            _, _, k, coarse, T_cr_centre = screened[i]
+            ref = refs[k]
+            res = align(
+                ref.templates[n_screen:], views[n_screen:], coarse.T_cr, cfg.align, ref.median_depth_m
+            )
+            problem = self._health(res, T_cr_centre, ref, (rc.max_offset_rel, rc.max_offset_deg))
+            if problem is None:
+                healthy.append((res, ref))
+            else:
+                problems.add(problem[0])
+        if not healthy:
+            return failed(
+                f"none of {len(picks)} refined hypotheses passed the checks ({', '.join(sorted(problems))})"
+            )
+        healthy.sort(key=lambda c: c[0].cost)
+        poses = [_renormalised(ref.T_world_ref @ inverse(res.T_cr)) for res, ref in healthy]
+        best, ref = healthy[0]
+        # the prediction's own cost; where it sees (almost) no map, nothing there explains the map
+        pred_cost, inside = best.empty_cost, 0
+        if pred_ref is not None:
+            T_cr_pred = inverse(T_pred) @ pred_ref.T_world_ref
+            cost, inside = stage_cost(pred_ref.templates[-1], views[-1], T_cr_pred, cfg.align)
+            if inside >= cfg.min_keypoints:
+                pred_cost = cost
+        if not best.cost < rc.max_cost_ratio * pred_cost:
+            return failed(
+                f"best cost {best.cost:.4f} not below {rc.max_cost_ratio} x the prediction's {pred_cost:.4f}"
+            )
+        other = rival(poses, [c[0].cost for c in healthy], 0, z, rc)
+        if other is not None:
+            return failed(
+                f"ambiguous: distinct poses with costs {best.cost:.4f} and {healthy[other][0].cost:.4f}"
+            )
+        min_corr, min_overlap = rc.min_correlation, rc.min_overlap
+        if self._quality:
+            recent = np.median(np.array(self._quality), axis=0)
+            min_corr = max(min_corr, rc.quality_fraction * recent[0])
+            min_overlap = max(min_overlap, rc.quality_fraction * recent[1])
+        if best.correlation < min_corr or best.overlap < min_overlap:
+            return failed(
+                f"best candidate too weak for a recovery: correlation {best.correlation:.2f} (needs "
+                f"{min_corr:.2f}), overlap {best.overlap:.2f} (needs {min_overlap:.2f})"
+            )
+        T_new = poses[0]
+        dt, dr = pose_distance(T_pred, T_new)
+        held = dt <= cfg.max_jump_rel * ref.median_depth_m and dr <= cfg.max_jump_deg
+        keep = rc.velocity == "keep" or (rc.velocity == "auto" and held)
+        v = self._velocity if keep else np.zeros(6)
+        t_us = lost.t_us
+        self._velocity = v.copy()
+        self._history = [(t_us - 10_000, T_new @ exp_se3_fast(-0.01 * v)), (t_us, T_new.copy())]
+        self._T_world_cam, self._t_us = T_new, t_us
+        self._reference = None  # the tracker's own reference is rendered at the recovered pose next
+        self._lost_streak = 0
+        self._relocalizations += 1
+        self._relocalize_time_s += time.perf_counter() - t_attempt
+        return TrackResult(
+            t_us, T_new.copy(), TrackStatus.OK,
+            message=(
+                f"relocalised on lost frame {streak} in a row, {dr:.2f}° / {dt:.3f} m from the prediction "
+                f"(cost {best.cost:.4f}, {pred_cost:.4f} at the prediction; velocity "
+                f"{'kept' if keep else 'reset to zero'})"
+            ),
+            num_events=lost.num_events, time_s=time.perf_counter() - start, T_world_pred=T_pred.copy(),
+            relocalized=True, relocalize_attempted=True, **_diagnostics(best, ref, True),
         )  # fmt: skip
 
     # --- internals ---------------------------------------------------------------------------------
@@ -465,25 +679,42 @@ class EdgeTracker:
             self._ref_map_version = self._map_version
         return bool(need)
 
-    def _render(self, T_world_ref: np.ndarray) -> Reference:
+    def _render(
+        self,
+        T_world_ref: np.ndarray,
+        stages: tuple[Stage, ...] | None = None,
+        camera: PinholeCamera | None = None,
+        max_keypoints: tuple[int, ...] | None = None,
+    ) -> Reference:
+        """The map rendered at ``T_world_ref`` into ``camera`` (the reference camera), one template per
+        stage (default: the alignment's stages), with ``max_keypoints`` per stage (default: the share of
+        ``config.max_keypoints`` of its level)."""
         cfg = self.config
+        camera = camera or self.ref_camera
+        stages = cfg.align.stages if stages is None else stages
+        if max_keypoints is None:
+            max_keypoints = tuple(
+                max(cfg.max_keypoints >> (2 * st.level), min(cfg.max_keypoints, 5000)) for st in stages
+            )
         p_ref = points_in_reference(self._points_world, T_world_ref)
-        occ, zbuf, _ = render_occupancy(p_ref, self.ref_camera)
+        occ, zbuf, _ = render_occupancy(p_ref, camera)
         depth = nearest_depth(zbuf)
         templates = [
             build_template(  # σ is given in tracking-camera pixels: the same blur in ray space
-                p_ref, self.ref_camera, st.sigma_px * cfg.reference_scale, min_template=cfg.min_template,
-                max_keypoints=max(cfg.max_keypoints >> (2 * st.level), min(cfg.max_keypoints, 5000)),
-                occupancy=(occ, zbuf), depth=depth,
+                p_ref, camera, st.sigma_px * cfg.reference_scale, min_template=cfg.min_template,
+                max_keypoints=k, occupancy=(occ, zbuf), depth=depth,
             )
-            for st in cfg.align.stages
+            for st, k in zip(stages, max_keypoints, strict=True)
         ]  # fmt: skip
         last = templates[-1]
         zmed = float(np.median(last.points[:, 2])) if last.num_keypoints else 1.0
         cond = scaled_condition(last.hessian(), zmed) if last.num_keypoints >= 6 else float("inf")
         return Reference(T_world_ref.copy(), templates, zmed, cond)
 
-    def _views(self, events: EventArray, events_right: EventArray | None) -> list[list[View]]:
+    def _undistort(
+        self, events: EventArray, events_right: EventArray | None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Left (and, with ``use_right``, right) events in undistorted pixels."""
         xy = undistort_events(events, self.undistortion)
         xy_r = None
         if (
@@ -493,8 +724,11 @@ class EdgeTracker:
             and len(events_right)
         ):
             xy_r = undistort_events(events_right, self.right[0])
+        return xy, xy_r
+
+    def _views(self, xy: np.ndarray, xy_r: np.ndarray | None, stages: tuple[Stage, ...]) -> list[list[View]]:
         out = []
-        for st in self.config.align.stages:
+        for st in stages:
             cam_l = level_camera(self.camera, st.level)
             views = [View(event_image(xy, self.camera.shape_hw, st.sigma_px, level=st.level), cam_l)]
             if xy_r is not None:
@@ -503,8 +737,17 @@ class EdgeTracker:
             out.append(views)
         return out
 
-    def _health(self, res: AlignResult, T_cr_pred: np.ndarray, ref: Reference) -> tuple[str, str] | None:
+    def _health(
+        self,
+        res: AlignResult,
+        T_cr_pred: np.ndarray,
+        ref: Reference,
+        max_jump: tuple[float, float] | None = None,
+    ) -> tuple[str, str] | None:
+        """None when ``res`` is a healthy alignment, else (reason, message). ``max_jump`` replaces the
+        (max_jump_rel, max_jump_deg) bound on the correction from the prediction."""
         cfg = self.config
+        jump_rel, jump_deg = (cfg.max_jump_rel, cfg.max_jump_deg) if max_jump is None else max_jump
         if not res.finite or not np.isfinite(res.cost):
             return "numerical", "the alignment produced non-finite values"
         ratio = res.inliers / max(res.num_residuals, 1)
@@ -526,9 +769,26 @@ class EdgeTracker:
             )
         jump = log_se3(res.T_cr @ inverse(T_cr_pred))
         dt, dr = np.linalg.norm(jump[:3]), np.rad2deg(np.linalg.norm(jump[3:]))
-        if dt > cfg.max_jump_rel * ref.median_depth_m or dr > cfg.max_jump_deg:
+        if dt > jump_rel * ref.median_depth_m or dr > jump_deg:
             return "diverged", f"correction from the prediction too large ({dt:.3f} m, {dr:.2f}°)"
         return None
+
+
+def _diagnostics(res: AlignResult, ref: Reference, refreshed: bool) -> dict:
+    """The TrackResult fields of an alignment against a reference."""
+    return {
+        "cost": res.cost,
+        "initial_cost": res.initial_cost,
+        "empty_cost": res.empty_cost,
+        "iterations": res.iterations,
+        "num_keypoints": ref.templates[-1].num_keypoints,
+        "inliers": res.inliers,
+        "inlier_ratio": res.inliers / max(res.num_residuals, 1),
+        "overlap": res.overlap,
+        "correlation": res.correlation,
+        "condition": ref.condition,
+        "reference_refreshed": refreshed,
+    }
 
 
 def _renormalised(T: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@
 - Loss: L1 between the RAW (unclipped) output and the target; for multi-pixel networks the mean runs
   over the non-NaN targets only (the reference's ``CustomMAELoss``), which for single-pixel targets
   (all present) is ``nn.L1Loss``.
-- AdamW (lr 1e-3, weight decay 0.01, PyTorch's betas and eps), batch 64, 3 epochs, no scheduler,
+- AdamW (lr 1e-3, weight decay 0.01, PyTorch's betas and eps), batch 64, 3 epochs, no scheduler
+  (``lr_schedule: cosine`` optionally anneals the rate for longer runs),
   no augmentation; the step order forward -> backward -> step -> zero_grad.
 - The two ensemble members learn from the even- and the odd-indexed DSIs (index within the sequence).
 
@@ -260,6 +261,8 @@ class TrainConfig:
         max_batches_per_epoch: stop each epoch after this many steps (None: all; for quick checks).
         eval_batch_size: samples per forward pass when evaluating.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
+        lr_schedule: ``"constant"`` (the paper's) or ``"cosine"``: per step from ``lr`` down to
+            ``lr / 100`` over all epochs, for runs longer than the paper's three epochs.
     """
 
     epochs: int = 3
@@ -271,8 +274,13 @@ class TrainConfig:
     max_batches_per_epoch: int | None = None
     eval_batch_size: int = 1024
     device: str = "cpu"
+    lr_schedule: str = "constant"
 
     def __post_init__(self) -> None:
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ConfigError(
+                f"training lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}"
+            )
         for name in ("epochs", "batch_size", "eval_batch_size"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -424,6 +432,11 @@ def train_network(
     if config.max_batches_per_epoch is not None:
         steps_per_epoch = min(steps_per_epoch, config.max_batches_per_epoch)
 
+    scheduler = None
+    if config.lr_schedule == "cosine":
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+            optimizer, T_max=config.epochs * steps_per_epoch, eta_min=config.lr / 100
+        )
     history: list[EpochStats] = []
     best: tuple[float, int, dict, dict] | None = None  # (val loss, epoch, net state, optimizer state)
     for epoch in range(1, config.epochs + 1):
@@ -448,6 +461,8 @@ def train_network(
             loss.backward()
             optimizer.step()
             optimizer.zero_grad()
+            if scheduler is not None:
+                scheduler.step()
             with torch.no_grad():
                 valid = torch.isfinite(t)
                 k = int(valid.sum())

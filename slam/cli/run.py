@@ -113,6 +113,12 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="trajectory alignment for ATE/ARE (default: se3 stereo, sim3 monocular)",
     )
+    parser.add_argument(
+        "--relocalize",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="after a tracking loss, search the pose again against the latest map (no ground truth)",
+    )
     parser.add_argument("--out", type=Path, help="new run folder (default runs/<sequence>/<time>)")
     rerun = parser.add_mutually_exclusive_group()
     rerun.add_argument(
@@ -141,6 +147,7 @@ def track(
         "t0_us": None if time_range is None else time_range[0],
         "t1_us": None if time_range is None else time_range[1],
         "dsi": DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
+        "relocalize": args.relocalize,
     }
     if args.mode == "online":
         return run_online(
@@ -183,6 +190,8 @@ def _tracking_summary(tracking: OfflineTrackingResult | OnlineResult | None) -> 
         "frames": len(tracking.results),
         "lost": tracking.num_lost,
         "relocalizations": tracking.relocalizations,
+        "relocalize_attempts": tracking.relocalize_attempts,
+        "relocalize_s": tracking.relocalize_s,
         "realtime_factor": tracking.realtime_factor,
         "tracking_s": tracking.tracking_s,
         "mapping_s": tracking.mapping_s,

@@ -56,6 +56,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--batch-size", type=int, help="samples per step (default 64)")
     parser.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-3)")
     parser.add_argument("--weight-decay", type=float, help="AdamW weight decay (default 0.01)")
+    parser.add_argument(
+        "--lr-schedule", choices=["constant", "cosine"], help="learning rate over the run (constant)"
+    )
     parser.add_argument("--seed", type=int, help="seed of weights, data order and pixel subsets (default 0)")
     parser.add_argument("--val-every", type=int, help="every k-th DSI of a member validates (0: none; 10)")
     parser.add_argument("--max-batches", type=int, help="stop each epoch after this many steps (quick runs)")
@@ -104,6 +107,7 @@ def resolve_protocol(
         "batch_size": args.batch_size,
         "lr": args.lr,
         "weight_decay": args.weight_decay,
+        "lr_schedule": args.lr_schedule,
         "seed": args.seed,
         "val_every": args.val_every,
         "max_batches_per_epoch": args.max_batches,

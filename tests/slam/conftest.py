@@ -1,6 +1,15 @@
+import numpy as np
 import pytest
 
-from sequences.synthetic.generate import SyntheticSequenceSpec, generate_synthetic_sequence
+from geometry.se3 import make_pose
+from geometry.so3 import exp_so3
+from geometry.trajectory import Trajectory
+from sequences.synthetic.generate import (
+    SyntheticSequenceSpec,
+    generate_synthetic_sequence,
+    scene_and_trajectory,
+)
+from sequences.tum import write_tum
 
 # A small DSEC-like stereo street: 192x144 (0.3 x the zurich_city_04 sensors), 0.45 s.
 SMALL_STREET = SyntheticSequenceSpec(
@@ -39,3 +48,25 @@ def small_street_long_root(tmp_path_factory):
     return generate_synthetic_sequence(
         SMALL_STREET_LONG, tmp_path_factory.mktemp("sequences") / "small_street_long", progress=False
     )
+
+
+def whip_pan_spec(root):
+    """SMALL_STREET_LONG's drive with the camera yawed by 5° within 3 ms at 1.45 s (a whip pan between
+    the GT-depth keyframes of 1.4 and 1.5 s), as a recorded path written under ``root``."""
+    _, trajectory = scene_and_trajectory(SMALL_STREET_LONG)
+    t = np.arange(trajectory.start_us, trajectory.end_us + 1, 1000)
+    s = np.clip((t - 1_450_000) / 3000.0, 0.0, 1.0)
+    s = s * s * (3.0 - 2.0 * s)
+    yaw = [make_pose(exp_so3(np.array([0.0, np.deg2rad(5.0) * a, 0.0])), np.zeros(3)) for a in s]
+    path = root / "whip_pan.tum"
+    write_tum(path, Trajectory(t, trajectory.interpolate(t) @ np.stack(yaw)))
+    return SyntheticSequenceSpec(
+        "street", "dsec_zurich_city_04", "dsec", 1.0, seed=1, resolution_scale=0.3, gt_max_depth_m=100.0,
+        trajectory_file=str(path),
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def small_street_whip_pan_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sequences")
+    return generate_synthetic_sequence(whip_pan_spec(root), root / "small_street_whip_pan", progress=False)

@@ -1,6 +1,6 @@
 """Offline tracking on the simulated street (192x144): the convergence basin, tracking a sequence
 against keyframe maps built from GT depth (and from the argmax depth of DSIs), loss when the map is
-out of view."""
+out of view, recovery from a whip pan by the relocaliser (and, separately, by a GT restart)."""
 
 import numpy as np
 import pytest
@@ -13,6 +13,7 @@ from slam.offline_tracking import (
     OfflineTrackingConfig,
     convergence_basin,
     gt_depth_keyframe,
+    pose_error,
     run_offline_tracking,
     tracking_camera,
 )
@@ -70,6 +71,50 @@ def test_a_map_out_of_view_is_flagged_lost(seq):
         res.status is TrackStatus.LOST and res.reason == "no_map_points" and "no map in view" in res.message
     )
     assert np.all(np.isfinite(res.T_world_cam))
+
+
+WHIP_PAN_US = 1_450_000  # the camera yaws by 5° within 3 ms (tests/slam/conftest.py)
+
+
+def errors_after(result, seq, t_us):
+    """(rotation °, translation m) errors against GT of the frames after ``t_us``."""
+    return [
+        pose_error(r.T_world_cam, seq.trajectory.interpolate(np.array([r.t_us]))[0])
+        for r in result.results
+        if r.t_us > t_us
+    ]
+
+
+def test_the_relocaliser_recovers_from_a_whip_pan_and_is_counted(small_street_whip_pan_root):
+    seq = open_dsec_sequence(small_street_whip_pan_root)
+    result = run_offline_tracking(seq)  # the relocaliser is on by default
+    assert result.relocalizations >= 1 and result.gt_restarts == 0
+    assert result.relocalize_attempts >= result.relocalizations
+    assert 0 < result.relocalize_s < result.tracking_s
+    recovered = [r for r in result.results if r.relocalized]
+    assert len(recovered) == result.relocalizations and recovered[0].t_us > WHIP_PAN_US
+    # recovered within a few frames of the pan, then tracked to the end at the accuracy of before
+    lost_after = [r for r in result.results if r.t_us > WHIP_PAN_US and not r.ok]
+    assert len(lost_after) <= 3, [r.reason for r in lost_after]
+    tail = errors_after(result, seq, recovered[0].t_us - 1)
+    assert max(deg for deg, _ in tail) < 0.5 and max(m for _, m in tail) < 0.1, tail
+    assert np.all(np.isfinite(result.T_world_cam))
+
+
+def test_without_recovery_the_whip_pan_loses_the_track(small_street_whip_pan_root):
+    seq = open_dsec_sequence(small_street_whip_pan_root)
+    result = run_offline_tracking(seq, OfflineTrackingConfig(relocalize=False))
+    assert result.relocalizations == 0 and result.relocalize_attempts == 0 and result.gt_restarts == 0
+    after = [r for r in result.results if r.t_us > WHIP_PAN_US + 10_000]
+    assert len(after) >= 10 and not any(r.ok for r in after)
+
+
+def test_the_gt_restart_is_counted_apart_from_recoveries(small_street_whip_pan_root):
+    seq = open_dsec_sequence(small_street_whip_pan_root)
+    result = run_offline_tracking(seq, OfflineTrackingConfig(relocalize=False, gt_restart=True))
+    # restarted at the GT pose of each keyframe it reaches lost (with the velocity of the pan, it can
+    # lose the track again before the next one)
+    assert result.gt_restarts >= 1 and result.relocalizations == 0 and result.relocalize_attempts == 0
 
 
 def test_bad_configuration_is_refused():
