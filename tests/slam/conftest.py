@@ -1,9 +1,12 @@
 import numpy as np
 import pytest
+import torch
+from test_depth_comparison import tiny_checkpoint
 
 from geometry.se3 import make_pose
 from geometry.so3 import exp_so3
 from geometry.trajectory import Trajectory
+from sequences.dsec.sequence import open_dsec_sequence
 from sequences.synthetic.generate import (
     SyntheticSequenceSpec,
     generate_synthetic_sequence,
@@ -70,3 +73,17 @@ def whip_pan_spec(root):
 def small_street_whip_pan_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("sequences")
     return generate_synthetic_sequence(whip_pan_spec(root), root / "small_street_whip_pan", progress=False)
+
+
+@pytest.fixture(scope="session")
+def reprojection_inputs(small_street_root, tmp_path_factory):
+    """A GT estimate of the small street wobbled 5 cm along x, and a tiny two-member ensemble."""
+    torch.set_num_threads(1)
+    d = tmp_path_factory.mktemp("run_inputs")
+    gt = open_dsec_sequence(small_street_root).trajectory
+    poses = gt.T_world_body.copy()
+    poses[:, 0, 3] += 0.05 * np.sin(np.arange(len(poses)) / 7.0)  # 5 cm of wobble along x
+    write_tum(d / "estimate.tum", Trajectory(gt.t_us, poses))
+    tiny_checkpoint(d / "even.pth", 1, 0)
+    tiny_checkpoint(d / "odd.pth", 1, 1)
+    return d

@@ -2,34 +2,19 @@
 
 import json
 
-import numpy as np
-import pytest
-import torch
-from test_depth_comparison import tiny_checkpoint
-
-from geometry.trajectory import Trajectory
-from sequences.dsec.sequence import open_dsec_sequence
-from sequences.tum import write_tum
 from slam.cli.run import main
 
 
-@pytest.fixture(scope="module")
-def inputs(small_street_root, tmp_path_factory):
-    torch.set_num_threads(1)
-    d = tmp_path_factory.mktemp("run_inputs")
-    gt = open_dsec_sequence(small_street_root).trajectory
-    poses = gt.T_world_body.copy()
-    poses[:, 0, 3] += 0.05 * np.sin(np.arange(len(poses)) / 7.0)  # 5 cm of wobble along x
-    write_tum(d / "estimate.tum", Trajectory(gt.t_us, poses))
-    tiny_checkpoint(d / "even.pth", 1, 0)
-    tiny_checkpoint(d / "odd.pth", 1, 1)
-    return d
-
-
-def test_reprojection_run_writes_the_report(small_street_root, inputs, tmp_path, capsys):
+def test_reprojection_run_writes_the_report(small_street_root, reprojection_inputs, tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["--sequence", str(small_street_root), "--map-poses", str(inputs / "estimate.tum")]
-    args += ["--weights", str(inputs / "even.pth"), str(inputs / "odd.pth"), "--num-planes", "20"]
+    args = ["--sequence", str(small_street_root), "--map-poses", str(reprojection_inputs / "estimate.tum")]
+    args += [
+        "--weights",
+        str(reprojection_inputs / "even.pth"),
+        str(reprojection_inputs / "odd.pth"),
+        "--num-planes",
+        "20",
+    ]
     args += ["--max-windows", "2", "--threads", "1", "--out", str(out)]
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
@@ -48,7 +33,7 @@ def test_reprojection_run_writes_the_report(small_street_root, inputs, tmp_path,
     assert "ATE RMSE" in capsys.readouterr().out
 
 
-def test_offline_mode_refuses_map_poses(small_street_root, inputs, tmp_path, capsys):
+def test_offline_mode_refuses_map_poses(small_street_root, reprojection_inputs, tmp_path, capsys):
     out = tmp_path / "run"
     args = [
         "--sequence",
@@ -56,7 +41,7 @@ def test_offline_mode_refuses_map_poses(small_street_root, inputs, tmp_path, cap
         "--mode",
         "offline",
         "--map-poses",
-        str(inputs / "estimate.tum"),
+        str(reprojection_inputs / "estimate.tum"),
     ]
     assert main([*args, "--out", str(out)]) == 2
     assert "--map-poses" in capsys.readouterr().err

@@ -4,31 +4,15 @@ import json
 
 import numpy as np
 import pytest
-import torch
 import yaml
-from test_depth_comparison import tiny_checkpoint
 
 from geometry.se3 import transform_points
-from geometry.trajectory import Trajectory
 from mapping.ply import read_ply
 from sequences.dsec.sequence import open_dsec_sequence
-from sequences.tum import read_tum, write_tum
+from sequences.tum import read_tum
 from slam.cli import eval as slam_eval
 from slam.cli import run as slam_run
 from slam.run_folder import INCOMPLETE
-
-
-@pytest.fixture(scope="module")
-def inputs(small_street_root, tmp_path_factory):
-    torch.set_num_threads(1)
-    d = tmp_path_factory.mktemp("run_folder_inputs")
-    gt = open_dsec_sequence(small_street_root).trajectory
-    poses = gt.T_world_body.copy()
-    poses[:, 1, 3] += 0.04 * np.cos(np.arange(len(poses)) / 5.0)  # 4 cm of wobble along y
-    write_tum(d / "estimate.tum", Trajectory(gt.t_us, poses))
-    tiny_checkpoint(d / "even.pth", 1, 0)
-    tiny_checkpoint(d / "odd.pth", 1, 1)
-    return d
 
 
 def _reprojection_args(root, inputs, out):
@@ -40,9 +24,9 @@ def _reprojection_args(root, inputs, out):
 
 
 @pytest.fixture(scope="module")
-def reprojection_run(small_street_root, inputs, tmp_path_factory):
+def reprojection_run(small_street_root, reprojection_inputs, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "reprojection"
-    assert slam_run.main(_reprojection_args(small_street_root, inputs, out)) == 0
+    assert slam_run.main(_reprojection_args(small_street_root, reprojection_inputs, out)) == 0
     return out
 
 
@@ -116,8 +100,8 @@ def test_slam_eval_run_dir_shorthand_and_other_alignment(reprojection_run, tmp_p
     assert slam_eval.main([str(reprojection_run), "--alignment", "none", "--out", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["tracking"]["alignment"] == "none"
-    # unaligned, the 4 cm wobble along y is seen in full: RMSE of 0.04 cos(.) over the windows' span
-    assert 0.01 < report["tracking"]["ate_rmse_m"] < 0.045
+    # unaligned, the 5 cm wobble along x is seen in full: RMSE of 0.05 sin(.) over the windows' span
+    assert 0.01 < report["tracking"]["ate_rmse_m"] < 0.055
     assert (out / "trajectory_top_view.png").is_file()
 
 
@@ -160,7 +144,7 @@ def test_resolved_config_repeats_the_run(reprojection_run, small_street_root, tm
     assert first == second
 
 
-def test_preset_values_and_command_line_overrides(small_street_root, inputs, tmp_path):
+def test_preset_values_and_command_line_overrides(small_street_root, tmp_path):
     preset = tmp_path / "preset.yaml"
     preset.write_text(
         yaml.safe_dump(
@@ -209,7 +193,7 @@ def test_missing_preset_is_a_clear_error(tmp_path, capsys):
     assert "nope.yaml" in capsys.readouterr().err
 
 
-def test_interrupted_run_stays_marked_incomplete(small_street_root, inputs, tmp_path, monkeypatch, capsys):
+def test_interrupted_run_stays_marked_incomplete(small_street_root, tmp_path, monkeypatch, capsys):
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 
