@@ -2,21 +2,29 @@
 
 All in one run, variants interleaved per repeat (the cores may be shared), medians reported:
 
-* the float32 matmul peak: ``torch.mm`` of two 2048x2048 float32 matrices with the same thread count;
+* the float32 and bfloat16 matmul peaks: ``torch.mm`` of two 2048x2048 matrices of that dtype with
+  the same thread count (bfloat16: oneDNN, AMX where the CPU has it);
 * Sub-DSIs per second of the fast forward (:class:`FastDerdNet`) for a single-pixel and a
-  multi-pixel network (``--planes`` x 7x7 random Sub-DSIs, ``--batch`` per call), and of the plain
-  nn.Module forward on the first ``--module-batch`` of them (256: its fastest batch here);
-* achieved GFLOP/s = counted model FLOPs per Sub-DSI x Sub-DSIs/s, and its fraction of the peak.
-  The count is the model's multiply-adds x 2 (27 conv taps per conv output, GRU input and hidden
-  projections of every step, dense layers); biases and the gates' elementwise ops are not counted,
-  nor the zeros the banded-GEMM conv of the fast path also multiplies (5.4x the conv's count);
+  multi-pixel network (``--planes`` x 7x7 random Sub-DSIs, ``--batch`` per call), in float32 and
+  with ``precision="bfloat16"``, and of the plain nn.Module forward on the first ``--module-batch``
+  of them (256: its fastest batch here);
+* achieved GFLOP/s = counted model FLOPs per Sub-DSI x Sub-DSIs/s, and its fraction of the peak
+  (bfloat16 rates against both peaks). The count is the model's multiply-adds x 2 (27 conv taps
+  per conv output, GRU input and hidden projections of every step, dense layers); biases and the
+  gates' elementwise ops are not counted, nor the zeros the banded-GEMM conv of the fast path also
+  multiplies (5.4x the conv's count);
 * ``predict_depth`` on a 640x480x``--planes`` DSI with 500 selected pixels and an ensemble of two
   single-pixel networks, whole call (confidence map, Sub-DSI gather, networks, depth map), fast vs
-  ``fast=False``; plus the network share of it (``predict_normalised`` on its 500 Sub-DSIs).
+  ``fast=False`` vs bfloat16; plus the network share of it (``predict_normalised`` on its 500
+  Sub-DSIs, both precisions).
 
-The fast and module outputs are compared on the benchmark inputs (max |difference|). Rates come
-from wall time; ``*_per_cpu_s`` also from the process's CPU time, which other jobs on shared cores
-inflate less. The last line is one JSON object.
+The fast and module outputs are compared on the benchmark inputs (max |difference|), and so are
+bfloat16 and float32 (``bf16_*``: random networks and votes here; the figures on real DSIs with the
+shipped weights are in :mod:`mapping.derdnet.fast_forward`). Rates come from wall time;
+``*_per_cpu_s`` also from the process's CPU time, which other jobs on shared cores inflate less.
+Each timed call starts after a 20 ms pause, so that an OpenMP team still spinning after the
+previous case (the matmul peaks) does not take a core from the next. The last line is one JSON
+object.
 
 Usage: python benchmarks/bench_derd.py [--threads 2] [--planes 100] [--batch 2048] [--repeats 5]
 """
@@ -46,6 +54,7 @@ from mapping.derdnet.inference import thread_limit
 
 PEAK_SIZE = 2048
 MAP_PIXELS = 500
+PAUSE_S = 0.02  # before each timed call: lets OpenMP threads of the previous case stop spinning
 
 
 def model_flops(
@@ -89,6 +98,8 @@ def main() -> None:
     rng = np.random.default_rng(0)
     single, multi = DerdNet(3, 1).eval(), DerdNet(3, 9).eval()
     fast_single, fast_multi = FastDerdNet(single), FastDerdNet(multi)
+    bf16_single = FastDerdNet(single, precision="bfloat16")
+    bf16_multi = FastDerdNet(multi, precision="bfloat16")
     x = torch.from_numpy(random_sub_dsis(rng, args.batch, args.planes))
     xm = x[: args.module_batch].clone()
 
@@ -108,16 +119,22 @@ def main() -> None:
 
     cases = {
         "peak": lambda: torch.mm(a, b),
+        "peak_bf16": lambda: torch.mm(a16, b16),
         "fast_single": lambda: fast_single(x),
         "fast_multi": lambda: fast_multi(x),
+        "bf16_single": lambda: bf16_single(x),
+        "bf16_multi": lambda: bf16_multi(x),
         "module_single": lambda: single(xm),
         "module_multi": lambda: multi(xm),
         "map_fast": lambda: predict_depth(dsi, mask, ensemble),
+        "map_bf16": lambda: predict_depth(dsi, mask, ensemble, precision="bfloat16"),
         "map_module": lambda: predict_depth(dsi, mask, ensemble, fast=False),
         "map_net_fast": lambda: predict_normalised(map_sub, ensemble),
+        "map_net_bf16": lambda: predict_normalised(map_sub, ensemble, precision="bfloat16"),
     }
     a = torch.randn(PEAK_SIZE, PEAK_SIZE)
     b = torch.randn(PEAK_SIZE, PEAK_SIZE)
+    a16, b16 = a.bfloat16(), b.bfloat16()
     times: dict[str, list[float]] = {k: [] for k in cases}
     cpu: dict[str, list[float]] = {k: [] for k in cases}
     with thread_limit(args.threads), torch.inference_mode():
@@ -125,34 +142,55 @@ def main() -> None:
             fn()
         for _ in range(args.repeats):
             for name, fn in cases.items():
+                time.sleep(PAUSE_S)
                 wall, used = timed(fn)
                 times[name].append(wall)
                 cpu[name].append(used)
         with torch.no_grad():
             err_single = (fast_single(x[:256]) - single(x[:256])).abs().max().item()
             err_multi = (fast_multi(x[:256]) - multi(x[:256])).abs().max().item()
+        bf16_err = max(
+            (bf16_single(x) - fast_single(x)).abs().max().item(),
+            (bf16_multi(x) - fast_multi(x)).abs().max().item(),
+        )
         fast_map = predict_depth(dsi, mask, ensemble).depth_m
         module_map = predict_depth(dsi, mask, ensemble, fast=False).depth_m
+        bf16_map = predict_depth(dsi, mask, ensemble, precision="bfloat16").depth_m
     med = {k: statistics.median(v) for k, v in times.items()}
     med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
 
     peak = 2 * PEAK_SIZE**3 / med["peak"] / 1e9
+    peak16 = 2 * PEAK_SIZE**3 / med["peak_bf16"] / 1e9
     flops1 = model_flops(args.planes, outputs=1)
     flops9 = model_flops(args.planes, outputs=9)
     rate1, rate9 = args.batch / med["fast_single"], args.batch / med["fast_multi"]
     mod1, mod9 = args.module_batch / med["module_single"], args.module_batch / med["module_multi"]
     gflops1, gflops9 = rate1 * flops1 / 1e9, rate9 * flops9 / 1e9
+    rate1_16, rate9_16 = args.batch / med["bf16_single"], args.batch / med["bf16_multi"]
+    gflops1_16, gflops9_16 = rate1_16 * flops1 / 1e9, rate9_16 * flops9 / 1e9
+    map_diff_16 = np.abs(bf16_map - fast_map)[np.isfinite(fast_map)]
     for name, v in times.items():
         runs = " ".join(f"{t * 1e3:.1f}" for t in v)
         print(f"{name:14s} median {med[name] * 1e3:9.2f} ms (CPU {med_cpu[name] * 1e3:9.2f} ms) runs {runs}")
     print(
-        f"peak {peak:.1f} GFLOP/s; MFLOP per Sub-DSI {flops1 / 1e6:.3f} (single), {flops9 / 1e6:.3f} (multi)"
+        f"peak {peak:.1f} GFLOP/s, bf16 {peak16:.1f}; MFLOP per Sub-DSI {flops1 / 1e6:.3f} (single), "
+        f"{flops9 / 1e6:.3f} (multi)"
     )
     print(
         f"single: {rate1:.0f} Sub-DSIs/s = {gflops1:.1f} GFLOP/s ({gflops1 / peak:.0%}); module {mod1:.0f}/s"
     )
     print(
         f"multi:  {rate9:.0f} Sub-DSIs/s = {gflops9:.1f} GFLOP/s ({gflops9 / peak:.0%}); module {mod9:.0f}/s"
+    )
+    for label, rate, gf in (("single", rate1_16, gflops1_16), ("multi", rate9_16, gflops9_16)):
+        print(
+            f"bf16 {label + ':':7s} {rate:.0f} Sub-DSIs/s = {gf:.1f} GFLOP/s ({gf / peak:.0%} of the fp32 "
+            f"peak, {gf / peak16:.1%} of the bf16 peak)"
+        )
+    print(
+        f"500-px map: {med['map_fast'] * 1e3:.1f} ms float32, {med['map_bf16'] * 1e3:.1f} ms bfloat16 "
+        f"(networks {med['map_net_fast'] * 1e3:.1f} / {med['map_net_bf16'] * 1e3:.1f} ms); bf16 depth "
+        f"|diff| max {map_diff_16.max():.3f} m, median {np.median(map_diff_16):.4f} m"
     )
     result = {
         "threads": args.threads,
@@ -181,6 +219,24 @@ def main() -> None:
         "matmul_peak_gflop_per_cpu_s": round(2 * PEAK_SIZE**3 / med_cpu["peak"] / 1e9, 1),
         "max_abs_diff_vs_module": max(err_single, err_multi),
         "max_abs_diff_500px_map_m": float(np.nanmax(np.abs(fast_map - module_map))),
+        # precision="bfloat16": bf16 conv and GRU input projections, float32 recurrence
+        "subdsi_per_s_bf16": round(rate1_16),
+        "subdsi_per_s_multipixel_bf16": round(rate9_16),
+        "speedup_bf16": round(rate1_16 / rate1, 2),
+        "speedup_bf16_multipixel": round(rate9_16 / rate9, 2),
+        "gflop_per_s_bf16": round(gflops1_16, 1),
+        "gflop_per_s_multipixel_bf16": round(gflops9_16, 1),
+        "bf16_matmul_peak_gflop_per_s": round(peak16, 1),
+        "fraction_of_matmul_peak_bf16": round(gflops1_16 / peak, 3),
+        "fraction_of_matmul_peak_multipixel_bf16": round(gflops9_16 / peak, 3),
+        "fraction_of_bf16_matmul_peak": round(gflops1_16 / peak16, 4),
+        "fraction_of_bf16_matmul_peak_multipixel": round(gflops9_16 / peak16, 4),
+        "ms_500px_map_bf16": round(med["map_bf16"] * 1e3, 1),
+        "ms_500px_map_networks_only_bf16": round(med["map_net_bf16"] * 1e3, 1),
+        "subdsi_per_cpu_s_bf16": round(args.batch / med_cpu["bf16_single"]),
+        "bf16_max_abs_diff": bf16_err,
+        "bf16_max_abs_depth_diff_m": float(map_diff_16.max()),
+        "bf16_median_abs_depth_diff_m": float(np.median(map_diff_16)),
     }
     print(json.dumps(result))
 

@@ -55,7 +55,7 @@ from mapping.derdnet import (
     selection_mask,
     thread_limit,
 )
-from mapping.derdnet.fast_forward import FastDerdNet
+from mapping.derdnet.fast_forward import FastDerdNet, check_precision
 from mapping.derdnet.inference import DEFAULT_BATCH_SIZE
 from mapping.derdnet.shipped import shipped_checkpoint_paths
 from sequences.registry import DSEC_DRIVES, MVSEC_SEQUENCES
@@ -197,6 +197,8 @@ class ComparisonConfig:
         batch_size: Sub-DSIs per forward pass.
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
         num_threads: torch / numba threads during the run (None: leave as they are).
+        precision: ``"float32"`` (default) or ``"bfloat16"``: the networks' arithmetic
+            (:class:`~mapping.derdnet.fast_forward.FastDerdNet`; bf16 changes depths by a few cm).
     """
 
     num_planes: int = 100
@@ -208,6 +210,10 @@ class ComparisonConfig:
     batch_size: int = DEFAULT_BATCH_SIZE
     device: str = "cpu"
     num_threads: int | None = None
+    precision: str = "float32"
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision)
 
 
 @dataclass(frozen=True, eq=False)
@@ -394,6 +400,7 @@ def _raw_outputs(
     nets: SequenceOf[torch.nn.Module],
     batch_size: int,
     device: torch.device,
+    precision: str = "float32",
 ) -> list[np.ndarray]:
     """RAW (unclipped) outputs (N, outputs) of each net, Sub-DSIs extracted once per chunk for all nets.
 
@@ -401,7 +408,8 @@ def _raw_outputs(
     (the ensemble averages raw outputs before clipping, as the reference's AveragedNetwork).
     """
     outs = [np.empty((rows.size, net.outputs), np.float32) for net in nets]
-    fast = [FastDerdNet(net, device=device) for net in nets]  # same outputs as net(x) to 1e-5, faster
+    # float32: same outputs as net(x) to 1e-5, faster
+    fast = [FastDerdNet(net, device=device, precision=precision) for net in nets]
     with torch.inference_mode():
         for start in range(0, rows.size, batch_size):
             stop = start + batch_size
@@ -448,7 +456,7 @@ def _derdnet_maps(
             if id(ckpt.net) not in device_nets:
                 device_nets[id(ckpt.net)] = _net_on(ckpt.net, device)
         nets = [device_nets[id(ckpt.net)] for _, _, ckpt in items]
-        outs = _raw_outputs(dsi.votes, rows, cols, radius, nets, config.batch_size, device)
+        outs = _raw_outputs(dsi.votes, rows, cols, radius, nets, config.batch_size, device, config.precision)
         for (kind, i, _), out in zip(items, outs, strict=True):
             raw[kind][i] = out
             centres[kind] = (rows, cols)

@@ -30,6 +30,7 @@ from mapping.derdnet.inference import (
 )
 from mapping.derdnet.model import MULTIPIXEL_OUTPUTS, DerdNet
 from mapping.derdnet.subdsi import (
+    confidence_and_sub_dsis,
     extract_sub_dsis,
     gather_sub_dsis,
     normalise_by_max,
@@ -46,6 +47,7 @@ __all__ = [
     "DerdNetCheckpoint",
     "DerdNetMetadata",
     "architecture_from_state_dict",
+    "confidence_and_sub_dsis",
     "depth_to_normalised",
     "ensemble_forward",
     "extract_sub_dsis",

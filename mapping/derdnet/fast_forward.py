@@ -25,7 +25,54 @@ or more of them once and evaluates the same function with a few large GEMMs and 
   (measured on 2 cores shared with other jobs: 4-30x slower than one thread).
 
 Shapes: Sub-DSIs (B, D, S, S) float32 on the pack's device, any D >= 1 (odd D gets a zero plane at
-the far end, exactly the conv's padding). Output: (B, outputs) mean of the members' RAW outputs.
+the far end, exactly the conv's padding), any strides (the plane-major arrays of
+:func:`~mapping.derdnet.subdsi.confidence_and_sub_dsis` too). Output: (B, outputs) mean of the
+members' RAW outputs.
+
+Precision (``precision=``)
+--------------------------
+``"float32"`` (default) is the computation above, bit for bit as before the option existed.
+
+``"bfloat16"`` is opt-in. The conv and the GRU input projections (46 % of the float32 time, and
+GEMMs large enough for bf16 to pay: 4x the float32 GEMM rate here, with AMX) take bfloat16 inputs
+and weights, accumulate in float32 and round their outputs to bfloat16; everything that carries
+state stays float32: the hidden state, the hidden GEMMs, the gate math and the dense head.
+
+- one conv GEMM per tile, (T b, 3 S^2 + 2) x (3 S^2 + 2, F + 2): the rows hold planes 2t, 2t + 1,
+  2t - 1 and two ones, written by a compiled pass that rounds to nearest even while it copies (in
+  the source's order; torch's converting strided copy took twice as long); the biases ride in the
+  GEMMs as bf16 high part + bf16 remainder rows read by those ones (exact to ~2^-16), so no
+  separate bias op and no bias rounding;
+- ReLU on the int16 bit patterns (a bf16 is negative exactly when its int16 view is; 5x torch's
+  bf16 ``relu_``);
+- input projections per chunk as one bf16 GEMM, widened into separate contiguous float32 r|z and
+  n buffers, so the gate ops run on contiguous rows.
+
+What was measured and left out: torch 2.13 has no float32-output bf16 GEMM on the CPU
+(``torch.mm(..., out_dtype=torch.float32)`` has no CPU kernel); oneDNN's
+``torch.backends.mkldnn.matmul.fp32_precision = "bf16"`` gives one, but it is a process-wide switch
+and slower than explicit bf16 for these shapes. bf16 hidden GEMMs (h rounded at every step) were
+10-15 % faster only with 512-Sub-DSI tiles, at 2.5x the median error. The tile stays 128 (64..1024
+within noise for bf16); larger tiles would also idle a worker on small batches.
+
+Accuracy (float32 vs bfloat16 on 3 windows of ``synthetic_street``, 640x480, D = 100, the
+``F_denser`` pixels, the shipped weights, depth in metres after clipping to 4-50 m):
+
+=================== ========= ======== ======== ========= =================================
+ensemble            outputs   median   p99      max       max relative (|dz| / z)
+=================== ========= ======== ======== ========= =================================
+stereo              39 320    1.7 mm   5.7 cm   18 cm     0.8 %
+multi-pixel         353 880   1.6 mm   4.7 cm   19 cm     1.0 %
+monocular           40 742    1.8 mm   6.4 cm   35 cm     2.2 %
+=================== ========= ======== ======== ========= =================================
+
+(one member alone: 1.9-2.5 mm, 6.4-7.8 cm, 20-40 cm.) The networks' own error against ground truth
+on those pixels is a median of 0.6-0.7 m (mean 3.8-4.5 m) in both precisions, unchanged to 1 mm.
+Speed (``benchmarks/bench_derd.py``, Sapphire Rapids with AMX, 2 cores of which another job held
+one): 15.0-15.6k Sub-DSIs/s against 9.3-10.7k in float32 (1.4-1.7x), the 500-pixel two-member map
+79-93 ms against 110-124 ms. The recurrence, float32 in both, is now most of the time, which is
+why bf16 reaches only ~10-15 % of the bf16 matmul peak. On a GPU the same ops run (a torch-op row
+layout instead of the compiled one); untested here for want of a GPU.
 """
 
 from __future__ import annotations
@@ -33,31 +80,32 @@ from __future__ import annotations
 import threading
 import weakref
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import numba
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 from core.errors import ConfigError, InputError
 from mapping.derdnet.model import DerdNet
+from mapping.derdnet.workers import worker_pool
 
 DEFAULT_TILE = 128  # Sub-DSIs per tile: the fastest on a 2 MB-L2 AVX-512 core (64..256 within ~10 %)
 DEFAULT_TILE_GPU = 16384  # a GPU wants wide GEMMs; its caches do not set the size (untested: no GPU here)
 CHUNK_STEPS = 8  # GRU steps whose input projections are computed together: 128 x 8 x 300 floats = 1.2 MB
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-_POOLS_LOCK = threading.Lock()
+PRECISIONS = ("float32", "bfloat16")
+
 _INTRA_OP_LOCK = threading.Lock()  # one tiled call at a time changes torch's (process-wide) thread count
 
 
-def _pool(workers: int) -> ThreadPoolExecutor:
-    with _POOLS_LOCK:
-        if workers not in _POOLS:
-            _POOLS[workers] = ThreadPoolExecutor(
-                workers, thread_name_prefix="derdnet", initializer=torch.set_num_threads, initargs=(1,)
-            )
-        return _POOLS[workers]
+def check_precision(precision: object) -> str:
+    """``precision`` itself when it is one of :data:`PRECISIONS`; otherwise a ConfigError that names both."""
+    if not isinstance(precision, str) or precision not in PRECISIONS:
+        allowed = ", ".join(repr(p) for p in PRECISIONS)
+        raise ConfigError(f"precision must be one of {allowed}, got {precision!r}")
+    return precision
 
 
 @dataclass(frozen=True)
@@ -78,6 +126,20 @@ class _Member:
     b2: torch.Tensor  # (outputs,)
 
 
+@dataclass(frozen=True)
+class _MemberBf16:
+    """One network for the bfloat16 path: bf16 conv and input-projection weights, float32 elsewhere.
+
+    Biases ride in the GEMMs as two constant-one input columns whose weight rows hold a bfloat16
+    high part and the bfloat16 remainder of the float32 bias, so each bias enters to ~2^-16 relative.
+    """
+
+    w_conv: torch.Tensor  # (3 S^2 + 2, F + 2) bf16: rows plane 2t, 2t + 1, 2t - 1, bias hi, bias lo;
+    #                       columns the F conv features, then two features that are exactly 1
+    w_ih: torch.Tensor  # (F + 2, 3H) bf16: w_ih, then b_i hi, b_i lo (read by those two 1 features)
+    exact: _Member  # float32 weights of the recurrence and the dense head
+
+
 def conv_band_matrices(weight: torch.Tensor, side: int) -> torch.Tensor:
     """The Conv3d kernel as three dense per-plane linear maps.
 
@@ -96,23 +158,39 @@ def conv_band_matrices(weight: torch.Tensor, side: int) -> torch.Tensor:
     return torch.stack(maps)
 
 
-_PACKED: weakref.WeakKeyDictionary[DerdNet, tuple[tuple, _Member]] = weakref.WeakKeyDictionary()
+_PACKED: weakref.WeakKeyDictionary[DerdNet, tuple[tuple, dict[str, _Member | _MemberBf16]]] = (
+    weakref.WeakKeyDictionary()
+)
 
 
-def _fingerprint(net: DerdNet, device: torch.device) -> tuple:
-    """Changes whenever a weight is replaced or updated in place (storage or version counter)."""
-    return (device, *((p.data_ptr(), p._version) for p in net.parameters()))
+def _fingerprint(net: DerdNet, device: torch.device) -> tuple | None:
+    """Changes whenever a weight is replaced or updated in place (storage or version counter).
+
+    None for a net with inference tensors (made under ``torch.inference_mode``): they keep no version
+    counter, so an in-place update could not be seen and such nets are packed afresh on every use.
+    """
+    params = list(net.parameters())
+    if any(p.is_inference() for p in params):
+        return None
+    return (device, *((p.data_ptr(), p._version) for p in params))
 
 
-def _pack_cached(net: DerdNet, device: torch.device) -> _Member:
-    """:func:`_pack`, reused while the net's weights are unchanged (packing costs ~0.4 ms a net)."""
+def _pack_cached(net: DerdNet, device: torch.device, precision: str = "float32") -> _Member | _MemberBf16:
+    """:func:`_pack` (and :func:`_pack_bf16`), reused while the net's weights are unchanged.
+
+    Packing costs ~0.4 ms a net. Both precisions of a net share one entry, renewed together.
+    """
     key = _fingerprint(net, device)
-    hit = _PACKED.get(net)
-    if hit is not None and hit[0] == key:
-        return hit[1]
-    member = _pack(net, device)
-    _PACKED[net] = (key, member)
-    return member
+    hit = _PACKED.get(net) if key is not None else None
+    packs = hit[1] if hit is not None and hit[0] == key else {}
+    if precision not in packs:
+        if "float32" not in packs:
+            packs["float32"] = _pack(net, device)
+        if precision == "bfloat16":
+            packs[precision] = _pack_bf16(packs["float32"])
+        if key is not None:
+            _PACKED[net] = (key, packs)
+    return packs[precision]
 
 
 def _pack(net: DerdNet, device: torch.device) -> _Member:
@@ -140,6 +218,29 @@ def _pack(net: DerdNet, device: torch.device) -> _Member:
     )
 
 
+def _bf16_split(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(hi, lo) bfloat16 with hi + lo = t to ~2^-16 relative (lo: the rounding remainder of hi)."""
+    hi = t.to(torch.bfloat16)
+    return hi, (t - hi.float()).to(torch.bfloat16)
+
+
+def _pack_bf16(m: _Member) -> _MemberBf16:
+    pixels, features = m.w_prev.shape
+    three_h = m.w_ih.shape[1]
+    w_conv = m.w_pair.new_zeros(3 * pixels + 2, features + 2)
+    w_conv[: 2 * pixels, :features] = m.w_pair
+    w_conv[2 * pixels : 3 * pixels, :features] = m.w_prev
+    hi, lo = _bf16_split(m.b_conv)
+    w_conv[3 * pixels, :features], w_conv[3 * pixels + 1, :features] = hi.float(), lo.float()
+    w_conv[3 * pixels, features] = w_conv[3 * pixels + 1, features + 1] = 1.0  # the two 1 features
+    w_ih = m.w_ih.new_zeros(features + 2, three_h)
+    w_ih[:features] = m.w_ih
+    hi, lo = _bf16_split(m.b_i)
+    w_ih[features], w_ih[features + 1] = hi.float(), lo.float()
+    bf16 = torch.bfloat16
+    return _MemberBf16(w_conv.to(bf16).contiguous(), w_ih.to(bf16).contiguous(), m)
+
+
 class FastDerdNet:
     """Inference-only packed copy of one DerdNet or an ensemble (raw outputs averaged, not clipped).
 
@@ -152,6 +253,8 @@ class FastDerdNet:
         device: where the packed weights live and the forward runs (default: the first net's).
         tile: Sub-DSIs per tile (see module docstring); None: ``DEFAULT_TILE`` on the CPU,
             ``DEFAULT_TILE_GPU`` elsewhere.
+        precision: ``"float32"`` (default) or ``"bfloat16"``: bf16 conv and GRU input projections
+            with a float32 recurrence (see the module docstring for its speed and accuracy).
     """
 
     def __init__(
@@ -160,6 +263,7 @@ class FastDerdNet:
         *,
         device: str | torch.device | None = None,
         tile: int | None = None,
+        precision: str = "float32",
     ) -> None:
         nets = [nets] if isinstance(nets, DerdNet) else list(nets)
         if not nets or any(not isinstance(n, DerdNet) for n in nets):
@@ -169,6 +273,7 @@ class FastDerdNet:
             raise ConfigError(f"members differ in (radius, outputs, channels, hidden): {sorted(arch)}")
         if tile is not None and (not isinstance(tile, int) or tile < 1):
             raise ConfigError(f"tile must be a positive integer or None, got {tile!r}")
+        self.precision = check_precision(precision)
         self.radius, self.outputs, self.channels, self.hidden = arch.pop()
         self.side = 2 * self.radius + 1
         self.device = torch.device(device) if device is not None else next(nets[0].parameters()).device
@@ -176,7 +281,7 @@ class FastDerdNet:
             tile = DEFAULT_TILE if self.device.type == "cpu" else DEFAULT_TILE_GPU
         self.tile = tile
         with torch.no_grad():
-            self._members = [_pack_cached(n, self.device) for n in nets]
+            self._members = [_pack_cached(n, self.device, self.precision) for n in nets]
 
     def __len__(self) -> int:
         return len(self._members)
@@ -205,13 +310,18 @@ class FastDerdNet:
         out = x.new_empty(batch, self.outputs)
         starts = range(0, batch, self.tile)
 
+        if self.precision == "bfloat16":
+            layout, forward = _time_major_bf16, _member_forward_bf16
+        else:
+            layout, forward = _time_major_pairs, _member_forward
+
         def run_tile(start: int) -> None:
             with torch.inference_mode():  # thread-local: set in each worker
-                tile = _time_major_pairs(x[start : start + self.tile])
+                tile = layout(x[start : start + self.tile])
                 acc = out[start : start + tile.shape[1]]
-                acc.copy_(_member_forward(self._members[0], tile))
+                acc.copy_(forward(self._members[0], tile))
                 for m in self._members[1:]:
-                    acc.add_(_member_forward(m, tile))
+                    acc.add_(forward(m, tile))
                 if len(self._members) > 1:
                     acc.div_(len(self._members))
 
@@ -224,7 +334,7 @@ class FastDerdNet:
             old = torch.get_num_threads()
             torch.set_num_threads(1)
             try:
-                list(_pool(workers).map(run_tile, starts))
+                list(worker_pool(workers).map(run_tile, starts))
             finally:
                 torch.set_num_threads(old)
         return out
@@ -249,6 +359,127 @@ def _time_major_pairs(x: torch.Tensor) -> torch.Tensor:
     return out.view(steps, b, 2 * pixels)
 
 
+def _time_major_bf16(x: torch.Tensor) -> torch.Tensor:
+    """(b, D, S, S) float32 -> (T, b, 3 S^2 + 2) bfloat16 conv rows of the bfloat16 path.
+
+    Row [t, i] holds planes 2t, 2t + 1 and 2t - 1 of Sub-DSI i (zero where a plane is missing: the
+    conv's depth padding) and two ones (the bias inputs), so one GEMM gives the conv pre-activation.
+    On the CPU one compiled pass in the source's order (half the time of torch's converting strided
+    copy); elsewhere torch ops; both round to nearest even, as ``Tensor.to(torch.bfloat16)``.
+    """
+    b, d, s, _ = x.shape
+    steps, pixels = (d + 1) // 2, s * s
+    if x.device.type != "cpu":
+        return _time_major_bf16_torch(x)
+    x = x.detach()
+    if b and (x.stride(3) != 1 or x.stride(2) != s):
+        x = x.contiguous()
+    # the kernel reads a 1-D span of the storage (contiguous typed, so its pixel loops vectorise)
+    # with the Sub-DSI and plane strides: C-contiguous and plane-major inputs alike, without a copy
+    si, sd = x.stride(0), x.stride(1)
+    span = ((b - 1) * si + (d - 1) * sd + pixels) if b else 0
+    flat = torch.as_strided(x, (span,), (1,)).view(torch.int32).numpy()
+    out = x.new_empty(steps, b, 3 * pixels + 2, dtype=torch.bfloat16)
+    _bf16_rows_kernel(flat, si, sd, d, pixels, out.view(torch.int16).numpy(), _BF16_ONE)
+    return out
+
+
+def _time_major_bf16_torch(x: torch.Tensor) -> torch.Tensor:
+    """:func:`_time_major_bf16` with torch ops (any device)."""
+    b, d, s, _ = x.shape
+    steps, pixels = (d + 1) // 2, s * s
+    out = x.new_empty(steps, b, 3 * pixels + 2, dtype=torch.bfloat16)
+    xb = x.to(torch.bfloat16)  # contiguous cast first: the strided copies below then move 2 bytes
+    if d % 2 == 0:
+        out[:, :, : 2 * pixels].unflatten(2, (2, pixels)).copy_(
+            xb.reshape(b, steps, 2, pixels).transpose(0, 1)
+        )
+    else:
+        flat = xb.reshape(b, d, pixels)
+        out[:, :, :pixels].copy_(flat[:, 0::2].transpose(0, 1))
+        out[:-1, :, pixels : 2 * pixels].copy_(flat[:, 1::2].transpose(0, 1))
+        out[-1, :, pixels : 2 * pixels].zero_()
+    out[1:, :, 2 * pixels : 3 * pixels].copy_(out[:-1, :, pixels : 2 * pixels])
+    out[0, :, 2 * pixels : 3 * pixels].zero_()
+    out[:, :, 3 * pixels :].fill_(1.0)
+    return out
+
+
+_BF16_ONE = np.int16(0x3F80)  # 1.0 in bfloat16
+
+
+@numba.njit(nogil=True, cache=True)
+def _bf16_rows_kernel(flat, si, sd, d, p, out, one) -> None:
+    """``out`` (T, b, 3P + 2) int16 bfloat16 patterns of float32 Sub-DSIs read from ``flat`` (int32 bits).
+
+    Pixel q of plane k of Sub-DSI i is ``flat[i si + k sd + q]``. Round to nearest even on the bit
+    patterns, as torch; NaN -> the quiet NaN 0x7FC0. The loops follow the source: Sub-DSI by Sub-DSI
+    when each is contiguous, plane by plane when the planes of consecutive Sub-DSIs are (the
+    plane-major arrays of :func:`~mapping.derdnet.subdsi.confidence_and_sub_dsis`).
+    """
+    steps, b, _ = out.shape
+    if sd > si:
+        for t in range(steps):
+            for i in range(b):
+                _bf16_row(flat, si, sd, d, p, i, t, out)
+    else:
+        for i in range(b):
+            for t in range(steps):
+                _bf16_row(flat, si, sd, d, p, i, t, out)
+    for t in range(steps):
+        for i in range(b):
+            out[t, i, 3 * p] = one
+            out[t, i, 3 * p + 1] = one
+
+
+@numba.njit(nogil=True, cache=True)
+def _bf16_row(flat, si, sd, d, p, i, t, out) -> None:
+    """Planes 2t, 2t + 1, 2t - 1 of Sub-DSI i (zero where absent) -> out[t, i, :3P]."""
+    row = out[t, i]
+    for k in range(3):
+        plane = 2 * t + k if k < 2 else 2 * t - 1
+        if plane < 0 or plane >= d:
+            row[k * p : (k + 1) * p] = 0
+            continue
+        src = flat[i * si + plane * sd : i * si + plane * sd + p]
+        dst = row[k * p : (k + 1) * p]
+        for q in range(p):
+            v = np.uint32(src[q])
+            if (v & np.uint32(0x7FFFFFFF)) > np.uint32(0x7F800000):
+                r = np.uint32(0x7FC0)
+            else:
+                r = (v + np.uint32(0x7FFF) + ((v >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16)
+            dst[q] = np.int16(np.uint16(r))
+
+
+def _gru_steps(
+    m: _Member, rz_in: torch.Tensor, n_in: torch.Tensor, h: torch.Tensor | None, h_n: torch.Tensor
+) -> torch.Tensor:
+    """GRU steps over float32 input projections (r z: (steps, b, 2H), n: (steps, b, H)) from h (None: 0).
+
+    The steps write into ``rz_in`` and ``n_in`` (views of one buffer, or two buffers); the returned
+    h is a view of ``n_in``. ``h_n``: a (b, H) scratch buffer.
+    """
+    hidden = h_n.shape[1]
+    # per-step views made once per chunk (unbind): view ops cost as much dispatch as math ops
+    rz_s, n_s = rz_in.unbind(0), n_in.unbind(0)
+    r_s, z_s = rz_in[:, :, :hidden].unbind(0), rz_in[:, :, hidden:].unbind(0)
+    for t in range(n_in.shape[0]):
+        if h is None:  # step 0 from h = 0: no hidden GEMM; n = tanh(i_n + r b_hn), h = n - z n
+            n = n_s[t].addcmul_(rz_s[t].sigmoid_()[:, :hidden], m.b_hn).tanh_()
+            h = n.addcmul_(n, z_s[t], value=-1.0)
+        else:
+            rz_s[t].addmm_(h, m.w_hh_rz).sigmoid_()
+            torch.addmm(m.b_hn, h, m.w_hh_n, out=h_n)
+            # n = tanh(i_n + r (W_hn h + b_hn)); h' = n + z (h - n), written over i_n
+            h = n_s[t].addcmul_(r_s[t], h_n).tanh_().lerp_(h, z_s[t])
+    return h
+
+
+def _dense_head(m: _Member, h: torch.Tensor) -> torch.Tensor:
+    return torch.addmm(m.b2, torch.addmm(m.b1, h, m.w1).relu_(), m.w2)
+
+
 def _member_forward(m: _Member, pairs: torch.Tensor, chunk_steps: int = CHUNK_STEPS) -> torch.Tensor:
     """One network on one tile: (T, b, 2 S^2) time-major plane pairs -> (b, outputs) raw output."""
     steps, b, two_p = pairs.shape
@@ -269,18 +500,39 @@ def _member_forward(m: _Member, pairs: torch.Tensor, chunk_steps: int = CHUNK_ST
         t1 = min(t0 + chunk, steps)
         gates = torch.addmm(m.b_i, conv[t0 * b : t1 * b], m.w_ih, out=buffer[: (t1 - t0) * b])
         g = gates.view(t1 - t0, b, 3 * hidden)
-        # per-step views made once per chunk (unbind): view ops cost as much dispatch as math ops
-        rz_s, r_s = g[:, :, : 2 * hidden].unbind(0), g[:, :, :hidden].unbind(0)
-        z_s, n_s = g[:, :, hidden : 2 * hidden].unbind(0), g[:, :, 2 * hidden :].unbind(0)
-        for t in range(t1 - t0):
-            if h is None:  # step 0 from h = 0: no hidden GEMM; n = tanh(i_n + r b_hn), h = n - z n
-                n = n_s[t].addcmul_(rz_s[t].sigmoid_()[:, :hidden], m.b_hn).tanh_()
-                h = n.addcmul_(n, z_s[t], value=-1.0)
-            else:
-                rz_s[t].addmm_(h, m.w_hh_rz).sigmoid_()
-                torch.addmm(m.b_hn, h, m.w_hh_n, out=h_n)
-                # n = tanh(i_n + r (W_hn h + b_hn)); h' = n + z (h - n), written over i_n
-                h = n_s[t].addcmul_(r_s[t], h_n).tanh_().lerp_(h, z_s[t])
+        h = _gru_steps(m, g[:, :, : 2 * hidden], g[:, :, 2 * hidden :], h, h_n)
         if t1 < steps:
             h = h.clone()  # it lives in the buffer that the next chunk overwrites
-    return torch.addmm(m.b2, torch.addmm(m.b1, h, m.w1).relu_(), m.w2)
+    return _dense_head(m, h)
+
+
+def _member_forward_bf16(m: _MemberBf16, rows3: torch.Tensor, chunk_steps: int = CHUNK_STEPS) -> torch.Tensor:
+    """:func:`_member_forward` with bf16 conv and input-projection GEMMs on :func:`_time_major_bf16` rows.
+
+    The GEMMs accumulate in float32 and round their outputs to bfloat16; the gate inputs are
+    widened back to float32 for a float32 recurrence (hidden GEMMs, gates, state) and dense head.
+    """
+    steps, b, k = rows3.shape
+    e = m.exact
+    hidden = e.w_hh_n.shape[0]
+    conv = torch.mm(rows3.view(steps * b, k), m.w_conv)  # bias included; the last 2 columns are 1
+    # ReLU on the bit patterns: a bfloat16 is negative exactly when its int16 view is, and int16 0
+    # is +0.0 (5x faster than bfloat16 relu_ on the CPU)
+    conv.view(torch.int16).clamp_min_(0)
+    chunk = min(chunk_steps, steps)
+    projected = conv.new_empty(chunk, b, 3 * hidden)
+    # r z and n in separate float32 buffers: the gate ops then run on contiguous rows
+    rz_buffer = rows3.new_empty(chunk, b, 2 * hidden, dtype=torch.float32)
+    n_buffer = rows3.new_empty(chunk, b, hidden, dtype=torch.float32)
+    h_n = rows3.new_empty(b, hidden, dtype=torch.float32)
+    h = None
+    for t0 in range(0, steps, chunk):
+        t1 = min(t0 + chunk, steps)
+        c = t1 - t0
+        torch.mm(conv[t0 * b : t1 * b], m.w_ih, out=projected[:c].view(c * b, 3 * hidden))  # b_i included
+        rz = rz_buffer[:c].copy_(projected[:c, :, : 2 * hidden])
+        n = n_buffer[:c].copy_(projected[:c, :, 2 * hidden :])
+        h = _gru_steps(e, rz, n, h, h_n)
+        if t1 < steps:
+            h = h.clone()
+    return _dense_head(e, h)

@@ -7,7 +7,13 @@ Per selected pixel: Sub-DSI (flipped near -> far, divided by its max; :mod:`mapp
 The networks run through :class:`~mapping.derdnet.fast_forward.FastDerdNet` (packed weights, GEMM
 conv and GRU; 1.3-1.6x the nn.Module forward on one CPU thread, and it keeps scaling with threads on
 shared cores where the module's intra-op threading collapses) unless ``fast=False`` asks for the
-nn.Module forward; both give the same numbers to float32 round-off.
+nn.Module forward; both give the same numbers to float32 round-off. ``precision="bfloat16"`` (fast
+forward only) runs its conv and GRU input projections in bfloat16: 1.4-1.6x the speed, depths
+within a few cm of float32 (figures in :mod:`~mapping.derdnet.fast_forward`); float32 is the default.
+
+:func:`predict_depth` reads the DSI once for the confidence map and the first batch of Sub-DSIs
+(:func:`~mapping.derdnet.subdsi.confidence_and_sub_dsis`): the same values as the confidence pass
+plus a Sub-DSI gather, without fetching every 7-float row of every block from memory on its own.
 
 Multi-pixel networks predict the 3x3 neighbourhood of each selected pixel (outputs row-major: row
 offset -1..+1 outer, column offset -1..+1 inner). Where neighbourhoods overlap we AVERAGE the
@@ -29,11 +35,10 @@ import torch
 from core.errors import ConfigError, InputError
 from mapping.depth_map import SemiDenseDepth
 from mapping.derdnet.checkpoints import DerdNetCheckpoint, load_checkpoint
-from mapping.derdnet.fast_forward import FastDerdNet
+from mapping.derdnet.fast_forward import FastDerdNet, check_precision
 from mapping.derdnet.model import MULTIPIXEL_OUTPUTS, DerdNet
-from mapping.derdnet.subdsi import extract_sub_dsis, selected_pixels
+from mapping.derdnet.subdsi import confidence_and_sub_dsis, selected_pixels
 from mapping.dsi import Dsi
-from mapping.pixel_selection import confidence_and_argmax
 
 DEFAULT_BATCH_SIZE = 2048  # 2048 Sub-DSIs of 100x7x7 float32 = 40 MB per chunk
 CENTRE = MULTIPIXEL_OUTPUTS // 2  # index of the centre pixel among the 9 row-major outputs
@@ -146,12 +151,22 @@ def _check_batch_size(batch_size: int) -> None:
         raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
 
 
+def _check_inference_settings(batch_size: int, fast: bool, precision: str) -> None:
+    _check_batch_size(batch_size)
+    check_precision(precision)
+    if precision != "float32" and not fast:
+        raise ConfigError(
+            f"precision={precision!r} needs the fast forward (fast=True); the nn.Module forward "
+            "(fast=False) runs in float32 only"
+        )
+
+
 def _networks(
-    checkpoints: Sequence[DerdNetCheckpoint], device: torch.device, fast: bool
+    checkpoints: Sequence[DerdNetCheckpoint], device: torch.device, fast: bool, precision: str = "float32"
 ) -> list[DerdNet] | FastDerdNet:
     """What :func:`ensemble_forward` runs: a FastDerdNet pack (cached per net) or eval-mode nn.Modules."""
     if fast:
-        return FastDerdNet([c.net for c in checkpoints], device=device)
+        return FastDerdNet([c.net for c in checkpoints], device=device, precision=precision)
     return [_on_device(c.net, device) for c in checkpoints]
 
 
@@ -176,6 +191,7 @@ def predict_normalised(
     device: str | torch.device = "cpu",
     num_threads: int | None = None,
     fast: bool = True,
+    precision: str = "float32",
 ) -> np.ndarray:
     """Clipped normalised depth of prepared Sub-DSIs.
 
@@ -183,14 +199,16 @@ def predict_normalised(
         sub_dsis: (N, D, S, S) float32 as :func:`extract_sub_dsis` makes them (near -> far, max 1).
         models: one checkpoint or an ensemble (outputs averaged raw, then clipped).
         fast: the packed fast forward (default) or, False, the nn.Module forward (same result).
+        precision: ``"float32"`` (default) or ``"bfloat16"`` (fast forward only: bf16 conv and GRU
+            input projections, float32 recurrence; see :mod:`~mapping.derdnet.fast_forward`).
 
     Returns:
         (N, outputs) float32 in [0, 1].
     """
     checkpoints = _as_checkpoints(models)
-    _check_batch_size(batch_size)
+    _check_inference_settings(batch_size, fast, precision)
     dev = resolve_device(device)
-    nets = _networks(checkpoints, dev, fast)
+    nets = _networks(checkpoints, dev, fast, precision)
     sub_dsis = np.ascontiguousarray(sub_dsis, np.float32)
     out = np.empty((len(sub_dsis), checkpoints[0].metadata.outputs), np.float32)
     with thread_limit(num_threads):
@@ -231,6 +249,7 @@ def predict_depth(
     device: str | torch.device = "cpu",
     num_threads: int | None = None,
     fast: bool = True,
+    precision: str = "float32",
 ) -> SemiDenseDepth:
     """DERD-Net depth at the selected pixels of a DSI.
 
@@ -246,6 +265,8 @@ def predict_depth(
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
         num_threads: torch / numba threads during the call (None: leave as they are).
         fast: the packed fast forward (default) or, False, the nn.Module forward (same result).
+        precision: ``"float32"`` (default) or ``"bfloat16"`` (fast forward only; depth within a
+            few cm of float32, see :mod:`~mapping.derdnet.fast_forward`).
 
     Returns:
         SemiDenseDepth with float32 depth [m] at the predicted pixels, NaN elsewhere; its confidence
@@ -253,7 +274,8 @@ def predict_depth(
 
     Raises:
         InputError: mask shape, or DSI planes that the checkpoint was not trained for.
-        ConfigError: models that disagree or lack a depth range, bad device / batch / thread settings.
+        ConfigError: models that disagree or lack a depth range, bad device / batch / thread /
+            precision settings.
     """
     checkpoints = _as_checkpoints(models)
     meta = checkpoints[0].metadata
@@ -274,17 +296,21 @@ def predict_depth(
         raise InputError(f"the mask has shape {mask.shape}, the DSI's images are (H, W) = {votes.shape[1:]}")
     if mask.dtype != bool and not np.issubdtype(mask.dtype, np.integer):
         raise InputError(f"the mask must be bool (or integer 0/1), got {mask.dtype}")
-    _check_batch_size(batch_size)
+    _check_inference_settings(batch_size, fast, precision)
     dev = resolve_device(device)
-    nets = _networks(checkpoints, dev, fast)
+    nets = _networks(checkpoints, dev, fast, precision)
 
     with thread_limit(num_threads):
-        confidence, _ = confidence_and_argmax(votes)
         rows, cols = selected_pixels(mask, meta.radius)
         y = np.empty((rows.size, meta.outputs), np.float32)
+        # the confidence pass over the whole DSI also gathers the first batch of Sub-DSIs
+        confidence, sub = confidence_and_sub_dsis(votes, rows[:batch_size], cols[:batch_size], meta.radius)
         for start in range(0, rows.size, batch_size):
             stop = start + batch_size
-            sub = extract_sub_dsis(votes, rows[start:stop], cols[start:stop], meta.radius)
+            if start > 0:
+                _, sub = confidence_and_sub_dsis(
+                    votes, rows[start:stop], cols[start:stop], meta.radius, confidence=confidence
+                )
             _forward_chunks(nets, sub, y[start:stop], batch_size, dev)
     z = normalised_to_depth(y, meta.zmin_m, meta.zmax_m)
     if multipixel:

@@ -9,6 +9,9 @@ checkpoints are applied here, at DERD-Net's input boundary:
 - each Sub-DSI is divided by its own maximum over (D, S, S); an all-zero Sub-DSI stays zero.
 
 Pixels closer than ``margin`` (3 in the reference, at least r) to the image border get no Sub-DSI.
+
+:func:`confidence_and_sub_dsis` gives the same Sub-DSIs together with the DSI's confidence map in
+one pass over the DSI (what :func:`~mapping.derdnet.inference.predict_depth` needs).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import numba
 import numpy as np
 
 from core.errors import ConfigError, InputError
+from mapping.derdnet.workers import run_parallel
 from mapping.pixel_selection import (
     PixelFilter,
     adaptive_threshold_mask,
@@ -115,6 +119,162 @@ def _check_centres(votes: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius
             f"{rows.min()}..{rows.max()}, cols {cols.min()}..{cols.max()})"
         )
     return np.ascontiguousarray(votes, np.float32), rows, cols, int(radius)
+
+
+BANDS_PER_WORKER = 4  # row bands of the streaming passes per worker thread (load balance)
+
+
+@numba.njit(nogil=True, cache=True)
+def _stream_band(votes, rows, cols, radius, y0, y1, first, stop, conf, out) -> None:
+    """Rows y0..y1-1 of every plane, in DSI order: their confidence (max over planes) into ``conf``
+    and the raw flipped blocks of Sub-DSIs first..stop-1 (centred in those rows) into ``out``
+    (D, N, S, S), copied while the band's rows are in cache.
+    """
+    num_planes, _, width = votes.shape
+    side = 2 * radius + 1
+    for k in range(num_planes):
+        for y in range(y0, y1):
+            if k == 0:
+                for x in range(width):
+                    conf[y, x] = votes[0, y, x]
+            else:
+                for x in range(width):  # a select, not a branch: the loop vectorises
+                    c, v = conf[y, x], votes[k, y, x]
+                    conf[y, x] = v if v > c else c
+        d = num_planes - 1 - k  # near -> far
+        for n in range(first, stop):
+            r0, c0 = rows[n] - radius, cols[n] - radius
+            for i in range(side):
+                for j in range(side):
+                    out[d, n, i, j] = votes[k, r0 + i, c0 + j]
+
+
+@numba.njit(nogil=True, cache=True)
+def _divide_planes(out, peaks, d0, d1) -> None:
+    """``out[d, n] /= peaks[n]`` for planes d0..d1-1 of plane-major Sub-DSIs (read in memory order)."""
+    _, count, side, _ = out.shape
+    for d in range(d0, d1):
+        for n in range(count):
+            peak = peaks[n]
+            for i in range(side):
+                for j in range(side):
+                    out[d, n, i, j] /= peak
+
+
+@numba.njit(nogil=True, cache=True)
+def _window_peaks(conf, rows, cols, radius, peaks) -> None:
+    """Each Sub-DSI's max = the max of the confidence over its window; 1 where it is 0 (kept as is)."""
+    side = 2 * radius + 1
+    for n in range(rows.size):
+        r0, c0 = rows[n] - radius, cols[n] - radius
+        peak = np.float32(0.0)
+        for i in range(side):
+            for j in range(side):
+                peak = max(peak, conf[r0 + i, c0 + j])
+        peaks[n] = peak if peak > 0 else np.float32(1.0)
+
+
+@numba.njit(nogil=True, cache=True)
+def _gather_planes(votes, rows, cols, radius, peaks, first, stop, out) -> None:
+    """Flipped, normalised blocks of Sub-DSIs first..stop-1 (rows ascending) into ``out`` (D, N, S, S).
+
+    Plane by plane: within a plane the blocks of neighbouring centres share cache lines and pages,
+    and they are written next to each other (plane-major), where a Sub-DSI at a time would take a
+    cache miss for every 7-float row of every plane.
+    """
+    num_planes = votes.shape[0]
+    side = 2 * radius + 1
+    for k in range(num_planes):
+        d = num_planes - 1 - k  # near -> far
+        for n in range(first, stop):
+            r0, c0 = rows[n] - radius, cols[n] - radius
+            peak = peaks[n]
+            for i in range(side):
+                for j in range(side):
+                    out[d, n, i, j] = votes[k, r0 + i, c0 + j] / peak
+
+
+def _bands(length: int, workers: int) -> list[int]:
+    """Edges of the ``BANDS_PER_WORKER * workers`` parts of 0..length (a part runs on one thread).
+
+    Several parts even for one worker: a band of a 640-px image's rows then stays in the L2 cache
+    between its confidence update and the block copies that read it back.
+    """
+    parts = max(1, min(length, BANDS_PER_WORKER * workers))
+    return [part * length // parts for part in range(parts + 1)]
+
+
+def confidence_and_sub_dsis(
+    votes: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    radius: int = DEFAULT_RADIUS,
+    *,
+    confidence: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The DSI's confidence map and :func:`extract_sub_dsis` of the given pixels, in one pass over the DSI.
+
+    The same values as ``confidence_and_argmax(votes)[0]`` and ``extract_sub_dsis(votes, rows, cols,
+    radius)``, in less time than those two: the Sub-DSI blocks are copied while the confidence pass
+    streams the DSI plane by plane, and each Sub-DSI's max is the max of the confidence over its
+    window. Runs on :mod:`~mapping.derdnet.workers` threads (``numba.get_num_threads()`` of them).
+
+    Args:
+        votes: (D, H, W) float32 DSI, plane 0 = farthest.
+        rows, cols: (N,) pixel centres, at least ``radius`` px from the border.
+        radius: half size r (S = 2r + 1).
+        confidence: the confidence map this function returned for the same ``votes``, to gather
+            further Sub-DSIs without recomputing it (it is returned as given).
+
+    Returns:
+        confidence (H, W) float32, and Sub-DSIs (N, D, S, S) float32 in the order of ``rows``: a
+        transposed view of a plane-major (D, N, S, S) array (``np.ascontiguousarray`` for a copy).
+    """
+    votes, rows, cols, radius = _check_centres(votes, rows, cols, radius)
+    num_planes, height, _ = votes.shape
+    if confidence is not None and (confidence.shape != votes.shape[1:] or confidence.dtype != np.float32):
+        raise InputError(
+            f"confidence must be the DSI's (H, W) = {votes.shape[1:]} float32 map, got "
+            f"{confidence.dtype} {confidence.shape}"
+        )
+    order = None
+    if rows.size > 1 and np.any(rows[1:] < rows[:-1]):
+        order = np.argsort(rows, kind="stable")
+        rows, cols = rows[order], cols[order]
+    workers = numba.get_num_threads()
+    side = 2 * radius + 1
+    out = np.empty((num_planes, rows.size, side, side), np.float32)
+    peaks = np.empty(rows.size, np.float32)
+    if confidence is None:
+        # one streaming pass: confidence and raw blocks; then each block divided by its window's max
+        confidence = np.empty(votes.shape[1:], np.float32)
+        edges = _bands(height, workers)
+        firsts = np.searchsorted(rows, edges)
+        run_parallel(
+            lambda i: _stream_band(
+                votes, rows, cols, radius, edges[i], edges[i + 1], firsts[i], firsts[i + 1], confidence, out
+            ),
+            range(len(edges) - 1),
+            workers,
+        )
+        _window_peaks(confidence, rows, cols, radius, peaks)
+        planes = _bands(num_planes, workers)
+        run_parallel(
+            lambda i: _divide_planes(out, peaks, planes[i], planes[i + 1]), range(len(planes) - 1), workers
+        )
+    else:
+        _window_peaks(confidence, rows, cols, radius, peaks)
+        parts = _bands(rows.size, workers)
+        run_parallel(
+            lambda i: _gather_planes(votes, rows, cols, radius, peaks, parts[i], parts[i + 1], out),
+            range(len(parts) - 1),
+            workers,
+        )
+    if order is not None:
+        unsorted = np.empty_like(out)
+        unsorted[:, order] = out
+        out = unsorted
+    return confidence, out.transpose(1, 0, 2, 3)
 
 
 def gather_sub_dsis(votes: np.ndarray, rows: np.ndarray, cols: np.ndarray, radius: int) -> np.ndarray:

@@ -88,6 +88,12 @@ def _parser() -> argparse.ArgumentParser:
     depth.add_argument("--threads", type=int, default=None, help="torch / numba threads (default: all)")
     depth.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     depth.add_argument("--batch-size", type=int, default=2048, help="Sub-DSIs per forward pass")
+    depth.add_argument(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="DERD-Net arithmetic (bfloat16: ~1.5x faster on CPUs with AMX, depths change by mm)",
+    )
     eval_traj.add_parser(sub)
     eval_run.add_parser(sub)
     return parser
@@ -230,6 +236,7 @@ def run_depth(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         device=args.device,
         num_threads=args.threads,
+        precision=args.precision,
     )
     time_range = None if args.time_range is None else tuple(round(t * 1e6) for t in args.time_range)
     result = run_depth_comparison(

@@ -134,6 +134,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--threads", type=int, default=None, help="numba / torch threads (default: all)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (DERD-Net)")
+    parser.add_argument(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="DERD-Net arithmetic of the depth comparison (bfloat16: ~1.5x faster with AMX, mm changes)",
+    )
     return parser
 
 
@@ -275,7 +281,9 @@ def _finish_reprojection(args, seq, out: Path, weights, tracking, map_poses, ali
         seq,
         {"gt": seq.trajectory, "tracked": map_poses},
         weights,
-        config=ComparisonConfig(num_planes=args.num_planes, num_threads=args.threads, device=args.device),
+        config=ComparisonConfig(
+            num_planes=args.num_planes, num_threads=args.threads, device=args.device, precision=args.precision
+        ),
         cameras=_cameras(args),
         time_range_us=time_range,
         max_windows=args.max_windows,

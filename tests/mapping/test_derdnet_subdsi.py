@@ -1,18 +1,20 @@
 """Sub-DSI extraction for DERD-Net: gather, near-first flip, per-Sub-DSI max normalisation, border."""
 
+import numba
 import numpy as np
 import pytest
 import torch
 
 from core.errors import InputError
 from mapping.derdnet import (
+    confidence_and_sub_dsis,
     extract_sub_dsis,
     gather_sub_dsis,
     normalise_by_max,
     selected_pixels,
     selection_mask,
 )
-from mapping.pixel_selection import PixelFilter
+from mapping.pixel_selection import PixelFilter, confidence_and_argmax
 
 torch.set_num_threads(1)
 
@@ -105,3 +107,43 @@ def test_centres_too_close_to_the_border_raise():
         extract_sub_dsis(votes, np.array([5, 5]), np.array([5]), 3)
     with pytest.raises(InputError, match=r"\(D, H, W\)"):
         extract_sub_dsis(votes[0], np.array([5]), np.array([5]), 3)
+
+
+@pytest.mark.parametrize("radius", [2, 3, 4])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_one_pass_confidence_and_sub_dsis_equal_the_two_passes(radius, threads):
+    rng = np.random.default_rng(10 + radius)
+    votes = (rng.random((17, 30, 26)) ** 3 * 9).astype(np.float32)
+    votes[:, 12:, 14:] = 0.0  # empty Sub-DSIs: the zero-max guard
+    rows = rng.integers(radius, 30 - radius, 60)  # unsorted, with repeats
+    cols = rng.integers(radius, 26 - radius, 60)
+    rows[:3], cols[:3] = [radius, 29 - radius, 20], [radius, 25 - radius, 20]
+    expected_conf = confidence_and_argmax(votes)[0]
+    expected = extract_sub_dsis(votes, rows, cols, radius)
+    old = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        for r, c in ((rows, cols), (np.sort(rows), cols[np.argsort(rows, kind="stable")])):
+            conf, sub = confidence_and_sub_dsis(votes, r, c, radius)
+            np.testing.assert_array_equal(conf, expected_conf)
+            np.testing.assert_array_equal(sub, extract_sub_dsis(votes, r, c, radius))
+            again_conf, again = confidence_and_sub_dsis(votes, r, c, radius, confidence=conf)
+            assert again_conf is conf
+            np.testing.assert_array_equal(again, sub)
+    finally:
+        numba.set_num_threads(old)
+    assert sub.shape == expected.shape and sub.dtype == np.float32
+    assert np.all(confidence_and_sub_dsis(votes, rows[:2], cols[:2], radius)[1][1] == 0)  # empty one
+    conf, none = confidence_and_sub_dsis(votes, rows[:0], cols[:0], radius)
+    assert none.shape == (0, 17, 2 * radius + 1, 2 * radius + 1)
+    np.testing.assert_array_equal(conf, expected_conf)
+
+
+def test_one_pass_rejects_a_confidence_map_of_another_dsi():
+    votes = np.ones((3, 10, 10), np.float32)
+    with pytest.raises(InputError, match="confidence must be the DSI's"):
+        confidence_and_sub_dsis(
+            votes, np.array([5]), np.array([5]), 3, confidence=np.ones((9, 10), np.float32)
+        )
+    with pytest.raises(InputError, match="at least 3 px inside"):
+        confidence_and_sub_dsis(votes, np.array([2]), np.array([5]), 3)
