@@ -61,12 +61,14 @@ Accuracy (float32 vs bfloat16 on 3 windows of ``synthetic_street``, 640x480, D =
 =================== ========= ======== ======== ========= =================================
 ensemble            outputs   median   p99      max       max relative (|dz| / z)
 =================== ========= ======== ======== ========= =================================
-stereo              39 320    1.7 mm   5.7 cm   18 cm     0.8 %
+stereo (3 epochs)   39 320    1.7 mm   5.7 cm   18 cm     0.8 %
+stereo (30 epochs)  43 276    1.9 mm   10.5 cm  44 cm
 multi-pixel         353 880   1.6 mm   4.7 cm   19 cm     1.0 %
 monocular           40 742    1.8 mm   6.4 cm   35 cm     2.2 %
 =================== ========= ======== ======== ========= =================================
 
-(one member alone: 1.9-2.5 mm, 6.4-7.8 cm, 20-40 cm.) The networks' own error against ground truth
+(one member alone: 1.9-2.5 mm, 6.4-7.8 cm, 20-40 cm; "30 epochs" are the shipped stereo weights,
+whose sharper response moves the tail more.) The 3-epoch networks' own error against ground truth
 on those pixels is a median of 0.6-0.7 m (mean 3.8-4.5 m) in both precisions, unchanged to 1 mm.
 Speed (``benchmarks/bench_derd.py``, Sapphire Rapids with AMX, 2 cores of which another job held
 one): 15.0-15.6k Sub-DSIs/s against 9.3-10.7k in float32 (1.4-1.7x), the 500-pixel two-member map

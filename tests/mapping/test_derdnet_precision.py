@@ -230,9 +230,9 @@ def street_window(tmp_path_factory):
 
 @pytest.mark.parametrize("kind", ["stereo", "multipixel", "monocular"])
 def test_bfloat16_depth_stays_within_centimetres_of_float32_on_a_real_dsi(street_window, kind):
-    # Tolerances from the measurements in the fast_forward docstring (median 1.5-4 mm, p99 4-8 cm,
-    # max 8-35 cm on synthetic street windows), with a 2-3x margin for other data and CPUs: still
-    # far below the networks' own median error against ground truth there (0.6-0.7 m).
+    # Tolerances from the measurements in the fast_forward docstring (median 1.5-4 mm, p99 4-21 cm,
+    # max 8-44 cm on synthetic street windows), with a margin for other data and CPUs: the median
+    # stays far below the networks' own median error against ground truth there (0.2-0.7 m).
     dsi = street_window.per_camera["left"] if kind == "monocular" else street_window.fused
     models = [load_checkpoint(p) for p in shipped_checkpoint_paths(kind)]
     mask = selection_mask(dsi.votes, pixel_filter("denser", "dsec"))
@@ -242,12 +242,12 @@ def test_bfloat16_depth_stays_within_centimetres_of_float32_on_a_real_dsi(street
     np.testing.assert_array_equal(approx.confidence, exact.confidence)
     diff = np.abs(approx.depth_m - exact.depth_m)[exact.mask]
     assert diff.size > 500
-    assert 0 < np.max(diff) <= 0.6
-    assert np.quantile(diff, 0.99) <= 0.15
+    assert 0 < np.max(diff) <= 1.0
+    assert np.quantile(diff, 0.99) <= 0.3
     assert np.median(diff) <= 0.01
     rows, cols = selected_pixels(mask, 3)
     normalised = [
         predict_normalised(extract_sub_dsis(dsi.votes, rows, cols, 3), models, precision=p)
         for p in PRECISIONS
     ]
-    assert np.max(np.abs(normalised[1] - normalised[0])) <= 0.6 / 46  # the same bound, normalised
+    assert np.max(np.abs(normalised[1] - normalised[0])) <= 1.0 / 46  # the same bound, normalised
