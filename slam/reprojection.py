@@ -27,7 +27,10 @@ from slam.depth_comparison import (
 )
 
 # report.json names of the comparison's methods (the ensemble when there is one, else the member)
-REPORT_METHODS = {"mcemvs": ("argmax",), "derdnet": ("derdnet", "derdnet_member")}
+REPORT_METHODS = {
+    "mcemvs": ("argmax",),
+    "derdnet": ("derdnet", "derdnet_member", "derdnet_multipixel", "derdnet_multipixel_member"),
+}
 REPORT_FIELDS = ("mae_m", "median_ae_m", "bad_pix_pct", "n_points")
 
 
@@ -88,7 +91,8 @@ def depth_by_pose_source(
     Args:
         sequence: the sequence (its own trajectory is the ground truth).
         poses: ``T_world_left`` per source name, e.g. ``{"gt": seq.trajectory, "tracked": est}``.
-        weights: DERD-Net ensembles (``single`` is used for the ``derdnet`` rows).
+        weights: DERD-Net ensembles: ``single`` gives the ``derdnet`` rows, or ``multi`` when
+            ``single`` is empty (multi-pixel maps).
         cameras: ``"stereo"`` or ``"monocular"``.
         time_range_us: restrict the windows; by default the span every source covers.
         on_window: called with (pose source, maps) for every evaluated window.
@@ -104,7 +108,7 @@ def depth_by_pose_source(
         seq = dataclasses.replace(sequence, trajectory=trajectory, pose_source=source)
         result = run_depth_comparison(
             seq,
-            dataclasses.replace(weights, multi=()),
+            dataclasses.replace(weights, multi=()) if weights.single else weights,
             config=config,
             time_range_us=(start, end),
             max_windows=max_windows,

@@ -38,12 +38,19 @@ from core.errors import ConfigError, SlamError
 from evaluation.trajectory_metrics import trajectory_errors
 from evaluation.trajectory_plots import plot_errors_over_time, plot_top_view
 from geometry.trajectory import Trajectory
+from mapping.depth_planes import DepthPlanes
 from mapping.derdnet.inference import thread_limit
 from sequences.registry import DEFAULT_SEQUENCE, open_sequence
 from sequences.tum import read_tum, write_tum
 from slam.cli.common import default_run_dir, require_new_output_dir, run_cli
 from slam.cli.presets import parse_with_preset, write_resolved
-from slam.depth_comparison import ComparisonConfig, ComparisonWeights, bad_pix_constants, default_weights
+from slam.depth_comparison import (
+    ComparisonConfig,
+    ComparisonWeights,
+    bad_pix_constants,
+    check_weights,
+    default_weights,
+)
 from slam.observer import NullObserver, ObserverGroup
 from slam.offline_tracking import OfflineTrackingConfig, OfflineTrackingResult, run_offline_tracking
 from slam.online_slam import OnlineConfig, OnlineResult, run_online
@@ -93,6 +100,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--time-range", nargs=2, type=float, metavar=("T0", "T1"), help="[s], sequence clock")
     parser.add_argument("--max-windows", type=int, help="evaluate at most this many DSI windows")
+    parser.add_argument(
+        "--multipixel",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="multi-pixel (3x3) DERD-Net for the maps and the depth rows (default: single-pixel)",
+    )
     parser.add_argument(
         "--monocular",
         action=argparse.BooleanOptionalAction,
@@ -155,12 +168,11 @@ def track(
         "dsi": DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
         "relocalize": args.relocalize,
     }
+    nets = _map_networks(weights)
     if args.mode == "online":
-        return run_online(
-            seq, OnlineConfig(**options), derdnet=weights.single, progress=True, observer=observer
-        )
+        return run_online(seq, OnlineConfig(**options), derdnet=nets, progress=True, observer=observer)
     return run_offline_tracking(
-        seq, OfflineTrackingConfig(**options), derdnet=weights.single, progress=True, observer=observer
+        seq, OfflineTrackingConfig(**options), derdnet=nets, progress=True, observer=observer
     )
 
 
@@ -225,12 +237,28 @@ def _cameras(args: argparse.Namespace) -> str:
 
 
 def _weights(args: argparse.Namespace) -> ComparisonWeights:
+    """One ensemble: single-pixel (monocular ones for --monocular when shipped) or multi-pixel."""
     if args.weights is None:
         weights = default_weights()
+        if args.multipixel:
+            return ComparisonWeights(multi=weights.multi)
         if args.monocular and weights.single_monocular:
             return ComparisonWeights(single=weights.single_monocular)
         return ComparisonWeights(single=weights.single)
-    return ComparisonWeights.load(single=args.weights)
+    weights = ComparisonWeights.load(**{"multi" if args.multipixel else "single": args.weights})
+    wanted = 9 if args.multipixel else 1
+    for ckpt in _map_networks(weights):
+        if ckpt.metadata.outputs != wanted:
+            kind = "multi-pixel (--multipixel)" if args.multipixel else "single-pixel"
+            raise ConfigError(
+                f"--weights {ckpt.source} has {ckpt.metadata.outputs} output(s); {kind} networks have "
+                f"{wanted}" + ("" if args.multipixel else " (add --multipixel for 9-output networks)")
+            )
+    return weights
+
+
+def _map_networks(weights: ComparisonWeights):
+    return weights.single or weights.multi
 
 
 def run(args: argparse.Namespace, observer_factory=None) -> int:
@@ -246,6 +274,8 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
     require_new_output_dir(out)
     weights = _weights(args)
     seq = open_sequence(args.sequence, data_root=args.data_root, poses=args.poses)
+    if args.map_source == "derdnet" or args.mode == "reprojection":  # D and depth range, before any work
+        check_weights(weights, DepthPlanes(*seq.depth_range_m, args.num_planes), (_cameras(args),))
     map_poses = read_tum(args.map_poses) if args.map_poses is not None else None
     alignment = args.alignment or ("sim3" if args.monocular else "se3")
     time_range = None if args.time_range is None else tuple(round(t * 1e6) for t in args.time_range)

@@ -226,3 +226,33 @@ def test_tum_estimate_is_written_for_offline_runs(offline_run):
     estimate = read_tum(offline_run / "trajectories" / "estimate.tum")
     report = json.loads((offline_run / "report.json").read_text())
     assert len(estimate.t_us) == report["tracking"]["frames"] - report["tracking"]["lost"]
+
+
+def test_multipixel_runs_map_the_3x3_neighbourhoods(small_street_root, reprojection_inputs, tmp_path):
+    from test_depth_comparison import tiny_checkpoint
+
+    tiny_checkpoint(tmp_path / "multi_even.pth", 9, 0)
+    tiny_checkpoint(tmp_path / "multi_odd.pth", 9, 1)
+    out = tmp_path / "multipixel"
+    args = _reprojection_args(small_street_root, reprojection_inputs, out)
+    i = args.index("--weights")
+    args[i + 1 : i + 3] = [str(tmp_path / "multi_even.pth"), str(tmp_path / "multi_odd.pth")]
+    assert slam_run.main([*args, "--multipixel"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    for path in sorted((out / "windows" / "gt").glob("*.npz")):
+        with np.load(path) as w:
+            derd, selected = np.isfinite(w["depth_derdnet_orig"]), w["selection_orig"]
+            # every selected pixel's 3x3 neighbourhood (inside the 3-pixel border) has a depth
+            assert derd[selected].all() and derd.sum() > 2 * selected.sum()
+    assert (
+        report["depth"]["gt"]["derdnet"]["orig"]["n_points"]
+        > report["depth"]["gt"]["mcemvs"]["orig"]["n_points"]
+    )
+
+
+def test_single_pixel_weights_are_refused_for_multipixel(
+    small_street_root, reprojection_inputs, tmp_path, capsys
+):
+    args = _reprojection_args(small_street_root, reprojection_inputs, tmp_path / "run")
+    assert slam_run.main([*args, "--multipixel"]) == 2
+    assert "networks have 9" in capsys.readouterr().err and not (tmp_path / "run").exists()
