@@ -7,6 +7,7 @@ from evaluation.trajectory_metrics import POORLY_CONDITIONED, TrajectoryErrors
 from slam.reprojection import REPORT_FIELDS, PoseSourceDepth
 
 REPORT_VERSION = 1
+DEPTH_FIGURE = "depth_comparison.png"  # a reprojection run's depth grid (slam.cli.run_figures)
 
 
 def _metrics_subset(m: DepthMetrics) -> dict:
@@ -34,7 +35,8 @@ def build_report(
                   (of the poses that rebuilt the DSIs, against ground truth, over the windows' span)
         depth: {<pose source>: {<method>: {<filter>: {mae_m, median_ae_m, bad_pix_pct, n_points}}},
                 relative_change: {<pose source>: {<method>: {<filter>: {same keys, relative}}}}}
-               pose sources "gt" and "tracked"; methods "mcemvs" (argmax) and "derdnet"
+               pose sources "gt" and "tracked"; methods "mcemvs" (argmax) and "derdnet";
+               figure_t_us: the window of depth_comparison.png
         depth_full: all ten metrics, same nesting
         timing_s: {total, <pose source>.dsi, <pose source>.argmax, <pose source>.derdnet, tracking, mapping}
     """
@@ -99,6 +101,14 @@ def report_markdown(report: dict) -> str:
                     f"| {source} | {names[method]} | F_{f} | {m['mae_m']:.3f} | {m['median_ae_m']:.3f} | "
                     f"{m['bad_pix_pct']:.2f} | {m['n_points']} | {d_mean} | {d_median} |"
                 )
+    if "figure_t_us" in report["depth"]:
+        lines += [
+            "",
+            f"Depth at {report['depth']['figure_t_us'] / 1e6:.6f} s (rows: GT poses, tracked poses; inverse "
+            "depth, near = red):",
+            "",
+            f"![depth comparison]({DEPTH_FIGURE})",
+        ]
     lines += [
         "",
         "![trajectory](trajectory_top_view.png)",

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 from evaluation.trajectory_plots import plot_errors_over_time, plot_top_view
 from slam.cli.common import default_run_dir, fresh_output_dir, require_new_output_dir
 from slam.run_evaluation import reevaluate_run
-from slam.run_report import report_markdown, tracking_markdown
+from slam.run_report import DEPTH_FIGURE, report_markdown, tracking_markdown
 
 
 def add_parser(sub) -> None:
@@ -42,6 +43,8 @@ def run_eval(args: argparse.Namespace) -> int:
         (staging / "report.md").write_text(markdown)
         plot_top_view(gt, errors, staging / "trajectory_top_view.png")
         plot_errors_over_time(errors, staging / "trajectory_errors.png")
+        if (args.run_dir / DEPTH_FIGURE).is_file():
+            shutil.copy2(args.run_dir / DEPTH_FIGURE, staging / DEPTH_FIGURE)
     print(markdown.split("\n![")[0])
     print(f"re-evaluation of {args.run_dir} -> {out}/ (report.md, report.json, plots)")
     return 0

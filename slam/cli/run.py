@@ -44,6 +44,7 @@ from sequences.registry import DEFAULT_SEQUENCE, open_sequence
 from sequences.tum import read_tum, write_tum
 from slam.cli.common import default_run_dir, require_new_output_dir, run_cli
 from slam.cli.presets import parse_with_preset, write_resolved
+from slam.cli.run_figures import write_depth_grid
 from slam.depth_comparison import (
     ComparisonConfig,
     ComparisonWeights,
@@ -56,8 +57,8 @@ from slam.offline_tracking import OfflineTrackingConfig, OfflineTrackingResult, 
 from slam.online_slam import OnlineConfig, OnlineResult, run_online
 from slam.reprojection import depth_by_pose_source
 from slam.run_folder import run_folder
-from slam.run_outputs import KeyframeWriter, WindowWriter
-from slam.run_report import build_report, report_markdown, tracking_markdown, tracking_report
+from slam.run_outputs import WINDOWS, KeyframeWriter, WindowWriter
+from slam.run_report import DEPTH_FIGURE, build_report, report_markdown, tracking_markdown, tracking_report
 from slam.window_dsi import DsiConfig
 
 
@@ -322,6 +323,7 @@ def _finish_reprojection(args, seq, out: Path, weights, tracking, map_poses, ali
     )
     windows = depth.comparisons["tracked"].windows_us
     window_us = (windows[0], windows[-1])
+    figure_t_us = write_depth_grid(out / WINDOWS, *seq.depth_range_m, out / DEPTH_FIGURE)
     errors = trajectory_errors(map_poses, seq.trajectory, alignment=alignment, window_us=window_us)
     unaligned = trajectory_errors(map_poses, seq.trajectory, alignment="none", window_us=window_us)
     timings = {}
@@ -330,6 +332,7 @@ def _finish_reprojection(args, seq, out: Path, weights, tracking, map_poses, ali
             timings[f"{source}.{stage}"] = seconds
     report = build_report(seq.name, args.mode, _cameras(args), depth, errors, unaligned, timings)
     report["tracking"]["window_us"] = list(window_us)
+    report["depth"]["figure_t_us"] = figure_t_us
     report["tracking"].update(_tracking_summary(tracking))
     if tracking is not None:
         report["timing_s"].update({"tracking": tracking.tracking_s, "mapping": tracking.mapping_s})

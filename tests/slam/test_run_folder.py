@@ -82,8 +82,11 @@ def test_slam_eval_reproduces_the_reprojection_report(reprojection_run, tmp_path
     out = tmp_path / "reeval"
     assert slam_eval.main(["run", str(reprojection_run), "--out", str(out)]) == 0
     again = json.loads((out / "report.json").read_text())
+    assert again["depth"]["figure_t_us"] == original["depth"]["figure_t_us"]
     for section in ("depth", "depth_full"):
         for source, by_method in original[section].items():
+            if source == "figure_t_us":
+                continue
             for method, by_filter in by_method.items():
                 for f, values in by_filter.items():
                     for key, value in values.items():
@@ -256,3 +259,20 @@ def test_single_pixel_weights_are_refused_for_multipixel(
     args = _reprojection_args(small_street_root, reprojection_inputs, tmp_path / "run")
     assert slam_run.main([*args, "--multipixel"]) == 2
     assert "networks have 9" in capsys.readouterr().err and not (tmp_path / "run").exists()
+
+
+def test_depth_grid_shows_the_middle_window_of_both_pose_sources(reprojection_run):
+    import cv2
+
+    report = json.loads((reprojection_run / "report.json").read_text())
+    t_us = report["depth"]["figure_t_us"]
+    grid = cv2.imread(str(reprojection_run / "depth_comparison.png"))
+    with np.load(reprojection_run / "windows" / "tracked" / f"{t_us}.npz") as w:
+        w_px, h_px = (int(v) for v in w["size_wh"])
+        derd = np.isfinite(w["depth_derdnet_orig"])
+    assert grid.shape == (2 * h_px, 4 * w_px, 3)
+    tile = grid[h_px:, 2 * w_px : 3 * w_px].copy()
+    tile[:24] = 0  # the label
+    lit = tile.any(axis=2)
+    assert np.array_equal(lit[24:], derd[24:])  # coloured exactly where DERD-Net gave a depth
+    assert "![depth comparison](depth_comparison.png)" in (reprojection_run / "report.md").read_text()
