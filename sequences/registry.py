@@ -34,8 +34,8 @@ SYNTHETIC: dict[str, SyntheticSequenceSpec] = {
     # The embedded default: a DSEC-like drive with the zurich_city_04 stereo calibration.
     "synthetic_street": SyntheticSequenceSpec(**_STREET, duration_s=10.0, seed=0),
     # Training data: other seeds give other street layouts and drives. 4 s each: three drives give
-    # about 120 DSIs (~120k Sub-DSIs at 1000 per DSI), the size of the paper's training sets; the
-    # shipped weights learn from all six (more layouts generalise better to the held-out street).
+    # about 120 DSIs (~120k Sub-DSIs at 1000 per DSI), the size of the paper's training sets (the
+    # shipped weights' protocol); train4..6 are three more layouts for larger training sets.
     **{
         f"synthetic_street_train{i}": SyntheticSequenceSpec(**_STREET, duration_s=4.0, seed=100 + i)
         for i in (1, 2, 3, 4, 5, 6)
