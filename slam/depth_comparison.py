@@ -431,18 +431,21 @@ def _ensemble_mean(raw: SequenceOf[np.ndarray]) -> np.ndarray:
 
 def _derdnet_maps(
     dsi: Dsi,
-    mask: np.ndarray,
+    masks: dict[str, np.ndarray],
     groups: dict[str, tuple[DerdNetCheckpoint, ...]],
     config: ComparisonConfig,
     device_nets: dict[int, torch.nn.Module],
-) -> dict[str, np.ndarray]:
-    """DERD-Net depth maps (H, W) float32 [m] of one DSI and selection, per DERD-Net method id.
+) -> dict[str, dict[str, np.ndarray]]:
+    """DERD-Net depth maps (H, W) float32 [m] of one DSI, per pixel selection and DERD-Net method id.
 
+    The networks run once on the union of the selections (a pixel's output depends on its Sub-DSI
+    only; F_orig is mostly inside F_denser), and each selection takes its own pixels from there.
     ``device_nets`` caches each network on the device (by ``id`` of the checkpoint's net) across calls.
     """
     device = resolve_device(config.device)
-    shape = mask.shape
-    maps: dict[str, np.ndarray] = {}
+    union = np.logical_or.reduce(list(masks.values()))
+    shape = union.shape
+    maps: dict[str, dict[str, np.ndarray]] = {name: {} for name in masks}
     # group the networks by Sub-DSI radius so each radius's Sub-DSIs are extracted once
     by_radius: dict[int, list[tuple[str, int, DerdNetCheckpoint]]] = {}
     for kind, members in groups.items():
@@ -451,7 +454,7 @@ def _derdnet_maps(
     raw: dict[str, list[np.ndarray]] = {kind: [None] * len(m) for kind, m in groups.items()}
     centres: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for radius, items in by_radius.items():
-        rows, cols = selected_pixels(mask, radius)
+        rows, cols = selected_pixels(union, radius)
         for _, _, ckpt in items:
             if id(ckpt.net) not in device_nets:
                 device_nets[id(ckpt.net)] = _net_on(ckpt.net, device)
@@ -466,14 +469,17 @@ def _derdnet_maps(
             continue
         meta = members[0].metadata
         y = _ensemble_mean(raw[kind]) if ensemble else raw[kind][0]
-        z = normalised_to_depth(y, meta.zmin_m, meta.zmax_m)  # clips to [0, 1] first
-        rows, cols = centres[kind]
-        if kind == "multi":
-            depth = merge_neighbourhoods(rows, cols, z, shape)
-        else:
-            depth = np.full(shape, np.nan)
-            depth[rows, cols] = z[:, 0]
-        maps[method] = depth.astype(np.float32)
+        z_all = normalised_to_depth(y, meta.zmin_m, meta.zmax_m)  # clips to [0, 1] first
+        rows_all, cols_all = centres[kind]
+        for name, mask in masks.items():
+            keep = mask[rows_all, cols_all]
+            rows, cols, z = rows_all[keep], cols_all[keep], z_all[keep]
+            if kind == "multi":
+                depth = merge_neighbourhoods(rows, cols, z, shape)
+            else:
+                depth = np.full(shape, np.nan)
+                depth[rows, cols] = z[:, 0]
+            maps[name][method] = depth.astype(np.float32)
     return maps
 
 
@@ -594,19 +600,26 @@ def run_depth_comparison(
             for cameras in setups:
                 dsi = dsis[cameras]
                 groups = {k: weights.members(cameras, k) for k in ("single", "multi")}
+                t0 = time.perf_counter()
+                by_filter, masks = {}, {}
                 for f in FILTERS:
-                    t0 = time.perf_counter()
                     argmax = argmax_depth(dsi, argmax_configs[f])
-                    depth = {"argmax": argmax.depth_m, "argmax_mf": morphological_filter(argmax).depth_m}
-                    mask = selection_mask(
+                    by_filter[f] = {
+                        "argmax": argmax.depth_m,
+                        "argmax_mf": morphological_filter(argmax).depth_m,
+                    }
+                    masks[f] = selection_mask(
                         dsi.votes, argmax_configs[f].pixel_filter, max_confidence=config.max_confidence
                     )
-                    t1 = time.perf_counter()
-                    depth.update(_derdnet_maps(dsi, mask, groups, config, device_nets))
-                    timings["argmax"] += t1 - t0
-                    timings["derdnet"] += time.perf_counter() - t1
                     maps.confidence[cameras] = argmax.confidence
-                    maps.selection[(cameras, f)] = mask
+                    maps.selection[(cameras, f)] = masks[f]
+                t1 = time.perf_counter()
+                for f, derd in _derdnet_maps(dsi, masks, groups, config, device_nets).items():
+                    by_filter[f].update(derd)
+                timings["argmax"] += t1 - t0
+                timings["derdnet"] += time.perf_counter() - t1
+                for f in FILTERS:
+                    depth = by_filter[f]
                     for method in METHODS:
                         if method not in depth:
                             continue
