@@ -32,8 +32,9 @@ The last line is one JSON object.
 Usage: python benchmarks/bench_viz.py [--repeats 5] [--keyframe-step-s 2.7] [--pose-step-s 0.01]
            [--loop-sequence synthetic_street_tiny] [--loop-repeats 3] [--loop-time-range T0 T1]
 
-A DSEC-size loop: ``--loop-sequence synthetic_street --loop-time-range 1 3`` (640 x 480, about a
-minute per run).
+A DSEC-size loop: ``--loop-sequence synthetic_street --loop-time-range 1 2.5`` (640 x 480, 7 s per
+run with argmax maps); ``--loop-map-source derdnet`` measures the default pipeline's loop (DERD-Net
+keyframe maps, about 1.5 s a keyframe), whose logging share is smaller.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ from geometry.so3 import exp_so3
 from geometry.trajectory import Trajectory
 from mapping.depth_planes import DepthPlanes
 from sequences.registry import open_sequence
+from slam.depth_comparison import default_weights
 from slam.observer import KeyframeView, NullObserver, PoseUpdate
 from slam.offline_tracking import OfflineTrackingConfig, run_offline_tracking
 from slam.window_dsi import WindowDsiBuilder
@@ -112,7 +114,8 @@ def loop_once(sequence, config: OfflineTrackingConfig, rrd: Path | None) -> tupl
     observer = NullObserver() if rrd is None else RerunObserver.create("save", path=rrd)
     if rrd is not None and not isinstance(observer, RerunObserver):
         raise RuntimeError(f"the Rerun recorder is not available (see the warning above): {type(observer)}")
-    result = run_offline_tracking(sequence, config, observer=observer)
+    derdnet = default_weights().single if config.map_source == "derdnet" else ()
+    result = run_offline_tracking(sequence, config, derdnet=derdnet, observer=observer)
     ok = [r for r in result.results if r.ok]
     estimate = None
     if len(ok) >= 2:
@@ -123,11 +126,13 @@ def loop_once(sequence, config: OfflineTrackingConfig, rrd: Path | None) -> tupl
     return seconds, result.duration_s, size, len(result.results)
 
 
-def measured_loop(name: str, repeats: int, time_range_s: tuple[float, float] | None = None) -> dict:
+def measured_loop(
+    name: str, repeats: int, time_range_s: tuple[float, float] | None = None, map_source: str = "argmax"
+) -> dict:
     """Median wall time of the offline loop without and with the recorder (module docstring)."""
     sequence = open_sequence(name, progress=False)
     t0, t1 = (None, None) if time_range_s is None else (round(t * 1e6) for t in time_range_s)
-    config = OfflineTrackingConfig(map_source="argmax", t0_us=t0, t1_us=t1)
+    config = OfflineTrackingConfig(map_source=map_source, t0_us=t0, t1_us=t1)
     null_s, rerun_s, rates = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         loop_once(sequence, config, None)  # warm-up: numba compilation
@@ -169,6 +174,12 @@ def main() -> None:
         help="registered sequence or DSEC-layout folder of the measured loop",
     )
     parser.add_argument("--loop-repeats", type=int, default=3)
+    parser.add_argument(
+        "--loop-map-source",
+        choices=["argmax", "derdnet", "gt"],
+        default="argmax",
+        help="keyframe maps of the measured loop (derdnet: the default pipeline's, slower keyframes)",
+    )
     parser.add_argument(
         "--loop-time-range", nargs=2, type=float, metavar=("T0", "T1"), help="[s] of the loop's sequence"
     )
@@ -253,7 +264,7 @@ def main() -> None:
     )
     loop_s = RATES["keyframe"] * args.keyframe_step_s + RATES["pose"] * args.pose_step_s
     projected_mb = RUN_S * sum(RATES[key] * sizes[key] for key in RATES) / 1e6
-    loop = measured_loop(args.loop_sequence, args.loop_repeats, args.loop_time_range)
+    loop = measured_loop(args.loop_sequence, args.loop_repeats, args.loop_time_range, args.loop_map_source)
     print(
         f"per keyframe {t_kf * 1e3:.1f} ms ({sizes['keyframe'] / 1e3:.0f} kB), "
         f"per pose {t_pose * 1e6:.0f} µs "
