@@ -93,6 +93,6 @@ def reevaluate_run(run_dir: Path, alignment: str | None = None) -> tuple[dict, T
     unaligned = trajectory_errors(estimate, gt, alignment="none", window_us=window_us)
     report = build_report(name, mode, cameras, window_depth(run_dir / WINDOWS), errors, unaligned, {})
     report["tracking"]["window_us"] = list(window_us)
-    if "figure_t_us" in original["depth"]:
-        report["depth"]["figure_t_us"] = original["depth"]["figure_t_us"]
+    if "figures" in original:
+        report["figures"] = original["figures"]
     return report, errors, gt

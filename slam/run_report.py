@@ -35,9 +35,9 @@ def build_report(
                   (of the poses that rebuilt the DSIs, against ground truth, over the windows' span)
         depth: {<pose source>: {<method>: {<filter>: {mae_m, median_ae_m, bad_pix_pct, n_points}}},
                 relative_change: {<pose source>: {<method>: {<filter>: {same keys, relative}}}}}
-               pose sources "gt" and "tracked"; methods "mcemvs" (argmax) and "derdnet";
-               figure_t_us: the window of depth_comparison.png
+               pose sources "gt" and "tracked"; methods "mcemvs" (argmax) and "derdnet"
         depth_full: all ten metrics, same nesting
+        figures: {depth_comparison: {file, t_us: the window shown}}
         timing_s: {total, <pose source>.dsi, <pose source>.argmax, <pose source>.derdnet, tracking, mapping}
     """
     full = depth.to_dict()
@@ -101,13 +101,14 @@ def report_markdown(report: dict) -> str:
                     f"| {source} | {names[method]} | F_{f} | {m['mae_m']:.3f} | {m['median_ae_m']:.3f} | "
                     f"{m['bad_pix_pct']:.2f} | {m['n_points']} | {d_mean} | {d_median} |"
                 )
-    if "figure_t_us" in report["depth"]:
+    figure = report.get("figures", {}).get("depth_comparison")
+    if figure is not None:
         lines += [
             "",
-            f"Depth at {report['depth']['figure_t_us'] / 1e6:.6f} s (rows: GT poses, tracked poses; inverse "
+            f"Depth at {figure['t_us'] / 1e6:.6f} s (rows: GT poses, tracked poses; inverse "
             "depth, near = red):",
             "",
-            f"![depth comparison]({DEPTH_FIGURE})",
+            f"![depth comparison]({figure['file']})",
         ]
     lines += [
         "",

@@ -332,7 +332,7 @@ def _finish_reprojection(args, seq, out: Path, weights, tracking, map_poses, ali
             timings[f"{source}.{stage}"] = seconds
     report = build_report(seq.name, args.mode, _cameras(args), depth, errors, unaligned, timings)
     report["tracking"]["window_us"] = list(window_us)
-    report["depth"]["figure_t_us"] = figure_t_us
+    report["figures"] = {"depth_comparison": {"file": DEPTH_FIGURE, "t_us": figure_t_us}}
     report["tracking"].update(_tracking_summary(tracking))
     if tracking is not None:
         report["timing_s"].update({"tracking": tracking.tracking_s, "mapping": tracking.mapping_s})

@@ -82,11 +82,9 @@ def test_slam_eval_reproduces_the_reprojection_report(reprojection_run, tmp_path
     out = tmp_path / "reeval"
     assert slam_eval.main(["run", str(reprojection_run), "--out", str(out)]) == 0
     again = json.loads((out / "report.json").read_text())
-    assert again["depth"]["figure_t_us"] == original["depth"]["figure_t_us"]
+    assert again["figures"] == original["figures"]
     for section in ("depth", "depth_full"):
         for source, by_method in original[section].items():
-            if source == "figure_t_us":
-                continue
             for method, by_filter in by_method.items():
                 for f, values in by_filter.items():
                     for key, value in values.items():
@@ -265,7 +263,7 @@ def test_depth_grid_shows_the_middle_window_of_both_pose_sources(reprojection_ru
     import cv2
 
     report = json.loads((reprojection_run / "report.json").read_text())
-    t_us = report["depth"]["figure_t_us"]
+    t_us = report["figures"]["depth_comparison"]["t_us"]
     grid = cv2.imread(str(reprojection_run / "depth_comparison.png"))
     with np.load(reprojection_run / "windows" / "tracked" / f"{t_us}.npz") as w:
         w_px, h_px = (int(v) for v in w["size_wh"])
