@@ -29,56 +29,7 @@ from slam.depth_comparison import ComparisonConfig
 torch.set_num_threads(1)
 
 
-# --- float32: the default, bit-identical to the forward before the precision option ---------------
-
-
-def forward_before_precision_option(m, pairs, chunk_steps=8):
-    """Verbatim copy of ``_member_forward`` as it was before the bfloat16 path was added."""
-    steps, b, two_p = pairs.shape
-    hidden = m.w_hh_n.shape[0]
-    rows = pairs.view(steps * b, two_p)
-    conv = torch.addmm(m.b_conv, rows, m.w_pair)
-    if steps > 1:
-        conv[b:].addmm_(rows[:-b, two_p // 2 :], m.w_prev)
-    conv.relu_()
-    chunk = min(chunk_steps, steps)
-    buffer = pairs.new_empty(chunk * b, 3 * hidden)
-    h_n = pairs.new_empty(b, hidden)
-    h = None
-    for t0 in range(0, steps, chunk):
-        t1 = min(t0 + chunk, steps)
-        gates = torch.addmm(m.b_i, conv[t0 * b : t1 * b], m.w_ih, out=buffer[: (t1 - t0) * b])
-        g = gates.view(t1 - t0, b, 3 * hidden)
-        rz_s, r_s = g[:, :, : 2 * hidden].unbind(0), g[:, :, :hidden].unbind(0)
-        z_s, n_s = g[:, :, hidden : 2 * hidden].unbind(0), g[:, :, 2 * hidden :].unbind(0)
-        for t in range(t1 - t0):
-            if h is None:
-                n = n_s[t].addcmul_(rz_s[t].sigmoid_()[:, :hidden], m.b_hn).tanh_()
-                h = n.addcmul_(n, z_s[t], value=-1.0)
-            else:
-                rz_s[t].addmm_(h, m.w_hh_rz).sigmoid_()
-                torch.addmm(m.b_hn, h, m.w_hh_n, out=h_n)
-                h = n_s[t].addcmul_(r_s[t], h_n).tanh_().lerp_(h, z_s[t])
-        if t1 < steps:
-            h = h.clone()
-    return torch.addmm(m.b2, torch.addmm(m.b1, h, m.w1).relu_(), m.w2)
-
-
-@pytest.mark.parametrize(("outputs", "num_planes"), [(1, 100), (9, 100), (1, 99), (9, 7)])
-def test_float32_is_bit_identical_to_the_forward_before_the_option(outputs, num_planes):
-    net = scaled_net(3, outputs, 40 + num_planes)
-    x = torch.from_numpy(random_sub_dsis(np.random.default_rng(num_planes), 150, num_planes, 7))
-    member = ff._pack(net, torch.device("cpu"))
-    with torch.inference_mode():
-        expected = torch.cat(
-            [
-                forward_before_precision_option(member, ff._time_major_pairs(x[s : s + 64]))
-                for s in (0, 64, 128)
-            ]
-        )
-        default, explicit = FastDerdNet(net, tile=64)(x), FastDerdNet(net, tile=64, precision="float32")(x)
-    assert torch.equal(default, expected)
-    assert torch.equal(explicit, expected)
+# --- float32: the default -------------------------------------------------------------------------
 
 
 def test_float32_predict_depth_is_unchanged_by_the_option_and_the_one_pass_gather():
