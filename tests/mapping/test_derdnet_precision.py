@@ -165,16 +165,12 @@ def test_bfloat16_on_cuda_matches_the_cpu_path():
 
 
 @pytest.fixture(scope="module")
-def street_window(tmp_path_factory):
+def street_window(small_street_root):
     """One window of a small synthetic street drive (192x144, the shipped weights' D = 100, 4-50 m)."""
     from sequences.dsec.sequence import open_dsec_sequence
-    from sequences.synthetic.generate import SyntheticSequenceSpec, generate_synthetic_sequence
     from slam.window_dsi import DsiConfig, WindowDsiBuilder
 
-    spec = SyntheticSequenceSpec(
-        "street", "dsec_zurich_city_04", "dsec", 0.45, seed=1, resolution_scale=0.3, gt_max_depth_m=100.0
-    )
-    root = generate_synthetic_sequence(spec, tmp_path_factory.mktemp("street") / "street", progress=False)
+    root = small_street_root
     builder = WindowDsiBuilder(open_dsec_sequence(root), DsiConfig(num_planes=100))
     return builder.build(int(builder.reference_times()[1]))
 

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -14,19 +16,6 @@ from sequences.synthetic.generate import (
 )
 from sequences.tum import write_tum
 
-# A small DSEC-like stereo street: 192x144 (0.3 x the zurich_city_04 sensors), 0.45 s.
-SMALL_STREET = SyntheticSequenceSpec(
-    "street", "dsec_zurich_city_04", "dsec", 0.45, seed=1, resolution_scale=0.3, gt_max_depth_m=100.0
-)
-
-
-@pytest.fixture(scope="session")
-def small_street_root(tmp_path_factory):
-    return generate_synthetic_sequence(
-        SMALL_STREET, tmp_path_factory.mktemp("sequences") / "small_street", progress=False
-    )
-
-
 # The issue's end-to-end check runs at the real DSEC resolution (640x480), 0.45 s.
 FULL_STREET = SyntheticSequenceSpec(
     "street", "dsec_zurich_city_04", "dsec", 0.45, seed=0, resolution_scale=1.0, gt_max_depth_m=100.0
@@ -40,39 +29,24 @@ def full_street_root(tmp_path_factory):
     )
 
 
-# Long enough (1 s) for DSI windows after the tracker's first keyframe.
-SMALL_STREET_LONG = SyntheticSequenceSpec(
-    "street", "dsec_zurich_city_04", "dsec", 1.0, seed=1, resolution_scale=0.3, gt_max_depth_m=100.0
-)
-
-
-@pytest.fixture(scope="session")
-def small_street_long_root(tmp_path_factory):
-    return generate_synthetic_sequence(
-        SMALL_STREET_LONG, tmp_path_factory.mktemp("sequences") / "small_street_long", progress=False
-    )
-
-
-def whip_pan_spec(root):
-    """SMALL_STREET_LONG's drive with the camera yawed by 5° within 3 ms at 1.45 s (a whip pan between
-    the GT-depth keyframes of 1.4 and 1.5 s), as a recorded path written under ``root``."""
-    _, trajectory = scene_and_trajectory(SMALL_STREET_LONG)
+def whip_pan_spec(base: SyntheticSequenceSpec, root):
+    """``base``'s drive with the camera yawed by 5° within 3 ms at 1.45 s (a whip pan between the
+    GT-depth keyframes of 1.4 and 1.5 s), as a recorded path written under ``root``."""
+    _, trajectory = scene_and_trajectory(base)
     t = np.arange(trajectory.start_us, trajectory.end_us + 1, 1000)
     s = np.clip((t - 1_450_000) / 3000.0, 0.0, 1.0)
     s = s * s * (3.0 - 2.0 * s)
     yaw = [make_pose(exp_so3(np.array([0.0, np.deg2rad(5.0) * a, 0.0])), np.zeros(3)) for a in s]
     path = root / "whip_pan.tum"
     write_tum(path, Trajectory(t, trajectory.interpolate(t) @ np.stack(yaw)))
-    return SyntheticSequenceSpec(
-        "street", "dsec_zurich_city_04", "dsec", 1.0, seed=1, resolution_scale=0.3, gt_max_depth_m=100.0,
-        trajectory_file=str(path),
-    )  # fmt: skip
+    return dataclasses.replace(base, trajectory_file=str(path))
 
 
 @pytest.fixture(scope="session")
-def small_street_whip_pan_root(tmp_path_factory):
+def small_street_whip_pan_root(small_street_long_spec, tmp_path_factory):
     root = tmp_path_factory.mktemp("sequences")
-    return generate_synthetic_sequence(whip_pan_spec(root), root / "small_street_whip_pan", progress=False)
+    spec = whip_pan_spec(small_street_long_spec, root)
+    return generate_synthetic_sequence(spec, root / "small_street_whip_pan", progress=False)
 
 
 @pytest.fixture(scope="session")

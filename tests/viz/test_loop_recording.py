@@ -18,15 +18,9 @@ from geometry.quaternion import quat_xyzw_to_rotation
 from geometry.trajectory import Trajectory
 from sequences.dsec.sequence import open_dsec_sequence
 from sequences.sequence import Sequence
-from sequences.synthetic.generate import SyntheticSequenceSpec, generate_synthetic_sequence
 from sequences.tum import read_tum
 from viz.rerun_observer import Decimation, pool
 
-# A small DSEC-like stereo street (192 x 144), 1 s: 8 DSI windows and more tracked poses than one
-# pose batch of the observer (Decimation.pose_batch), so the columns are sent in several batches.
-STREET = SyntheticSequenceSpec(
-    "street", "dsec_zurich_city_04", "dsec", 1.0, seed=1, resolution_scale=0.3, gt_max_depth_m=100.0
-)
 ATOL = 1e-5  # the recording stores float32 (positions of ~10 m), the TUM file 9 decimals
 
 
@@ -42,7 +36,9 @@ class LoopRun:
 
 
 @pytest.fixture(scope="module")
-def loop_run(tmp_path_factory) -> LoopRun:
+def loop_run(small_street_long_root, tmp_path_factory) -> LoopRun:
+    """The 1 s small street (192 x 144): 8 DSI windows and more tracked poses than one pose batch of
+    the observer (Decimation.pose_batch), so the columns are sent in several batches."""
     from viz.run_entry import main
 
     base = tmp_path_factory.mktemp("loop_recording")
@@ -51,7 +47,7 @@ def loop_run(tmp_path_factory) -> LoopRun:
         # rerun and matplotlib write under $HOME
         mp.setenv("HOME", str(base / "home"))
         mp.setenv("MPLCONFIGDIR", str(base / "mpl"))
-        root = generate_synthetic_sequence(STREET, base / "street", progress=False)
+        root = small_street_long_root
         args = ["--sequence", str(root), "--mode", "offline", "--map-source", "argmax", "--threads", "1"]
         assert main([*args, "--rerun", "--out", str(out)]) == 0
     tum = out / "trajectories" / "estimate.tum"
@@ -239,8 +235,9 @@ def test_keyframe_depth_images_are_metres_inside_the_dsi_range(loop_run):
         np.testing.assert_array_equal(selection == 1, valid)  # a pixel got a depth iff it is selected
 
 
-def test_gt_depth_images_are_the_pooled_ground_truth(loop_run):
+def test_gt_depth_images_are_the_pooled_ground_truth(loop_run, small_street_long_spec):
     seq = loop_run.sequence
+    gt_max_m = small_street_long_spec.gt_max_depth_m
     t, images, meters, _ = _depth_images(loop_run.rrd, "gt")
     assert len(images) >= 2 and all(m == [1.0] for m in meters)
     s = Decimation().image_downscale
@@ -249,4 +246,4 @@ def test_gt_depth_images_are_the_pooled_ground_truth(loop_run):
         assert found is not None
         expected = np.nan_to_num(pool(np.asarray(found[1], np.float32), s, "nearest_depth"), nan=0.0)
         np.testing.assert_array_equal(image, expected)
-        assert np.all(np.isfinite(image)) and np.all(image[image > 0] <= STREET.gt_max_depth_m + 1e-3)
+        assert np.all(np.isfinite(image)) and np.all(image[image > 0] <= gt_max_m + 1e-3)
