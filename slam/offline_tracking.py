@@ -156,8 +156,21 @@ class OfflineTrackingConfig:
             raise ConfigError(f"map_source must be 'gt', 'argmax' or 'derdnet', got {self.map_source!r}")
 
 
+class TrackingCounts:
+    """LOST frames and real-time factor of a run result with ``results``, ``tracking_s``, ``duration_s``."""
+
+    @property
+    def num_lost(self) -> int:
+        return sum(not r.ok for r in self.results)
+
+    @property
+    def realtime_factor(self) -> float:
+        """Tracking time / sequence time (< 1: faster than the sequence plays)."""
+        return self.tracking_s / self.duration_s if self.duration_s > 0 else float("inf")
+
+
 @dataclass
-class OfflineTrackingResult:
+class OfflineTrackingResult(TrackingCounts):
     """Poses and diagnostics of an offline tracking run.
 
     Attributes:
@@ -194,15 +207,6 @@ class OfflineTrackingResult:
     @property
     def T_world_cam(self) -> np.ndarray:
         return np.stack([r.T_world_cam for r in self.results]) if self.results else np.empty((0, 4, 4))
-
-    @property
-    def num_lost(self) -> int:
-        return sum(not r.ok for r in self.results)
-
-    @property
-    def realtime_factor(self) -> float:
-        """Tracking time / sequence time (< 1: faster than the sequence plays)."""
-        return self.tracking_s / self.duration_s if self.duration_s > 0 else float("inf")
 
 
 def run_offline_tracking(

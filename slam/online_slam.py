@@ -28,7 +28,7 @@ from mapping.dsi import Dsi
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
 from slam.observer import NullObserver, SlamObserver, keyframe_view, pose_update
-from slam.offline_tracking import gt_start, keyframe_depth, tracking_camera, tracking_errors
+from slam.offline_tracking import TrackingCounts, gt_start, keyframe_depth, tracking_camera, tracking_errors
 from slam.window_dsi import DsiConfig, WindowDsiBuilder
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult
 
@@ -78,7 +78,7 @@ class OnlineConfig:
 
 
 @dataclass
-class OnlineResult:
+class OnlineResult(TrackingCounts):
     """Poses, keyframes and errors of an online run.
 
     Attributes:
@@ -106,14 +106,6 @@ class OnlineResult:
     gt_restarts: int = 0
     relocalize_attempts: int = 0
     relocalize_s: float = 0.0
-
-    @property
-    def num_lost(self) -> int:
-        return sum(not r.ok for r in self.results)
-
-    @property
-    def realtime_factor(self) -> float:
-        return self.tracking_s / self.duration_s if self.duration_s > 0 else float("inf")
 
 
 def run_online(
