@@ -1,4 +1,4 @@
-"""Synthetic sequences shared by the test folders (generated once per session)."""
+"""Synthetic sequences shared by the test folders under tests/ (generated once per session)."""
 
 import pytest
 
