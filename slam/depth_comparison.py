@@ -60,7 +60,7 @@ from mapping.derdnet.inference import DEFAULT_BATCH_SIZE
 from mapping.derdnet.shipped import shipped_checkpoint_paths
 from sequences.registry import DSEC_DRIVES, MVSEC_SEQUENCES
 from sequences.sequence import Sequence
-from slam.window_dsi import DsiConfig, WindowDsiBuilder
+from slam.window_dsi import DsiConfig, WindowDsi, WindowDsiBuilder
 
 CameraSetup = Literal["stereo", "monocular"]
 CAMERA_SETUPS: tuple[str, ...] = ("stereo", "monocular")
@@ -506,6 +506,170 @@ def _window_times(
     return times if max_windows is None else times[:max_windows]
 
 
+class WindowEvaluator:
+    """Evaluates the comparison's methods on window DSIs one at a time and pools them on request.
+
+    :func:`run_depth_comparison` builds the DSIs and feeds them in; the reprojection experiment also
+    feeds the offline tracker's own keyframe DSIs (:class:`slam.reprojection.GtPoseWindows`), so a DSI
+    built for a keyframe map is never built again for the depth table.
+
+    Args:
+        sequence: a sequence with ground-truth depth.
+        weights: the DERD-Net ensembles (groups left empty give no rows).
+        planes: the DSIs' depth planes (the weights are checked against them here).
+        config: selection and inference settings.
+        setups: camera setups to evaluate (``"stereo"`` reads the fused DSI, ``"monocular"`` the left).
+        bad_pix: override of :func:`bad_pix_constants`.
+
+    Attributes:
+        timings_s: wall-clock seconds per stage (``dsi`` is added by whoever builds the DSIs).
+    """
+
+    def __init__(
+        self,
+        sequence: Sequence,
+        weights: ComparisonWeights,
+        planes: DepthPlanes,
+        config: ComparisonConfig,
+        setups: SequenceOf[str],
+        bad_pix: StereoConstants | None = None,
+    ) -> None:
+        if sequence.depth_gt is None or len(sequence.depth_gt) == 0:
+            raise InputError(f"{sequence.name} has no ground-truth depth; the comparison needs it")
+        check_weights(weights, planes, setups)
+        self.sequence, self.weights, self.planes, self.config = sequence, weights, planes, config
+        self.setups = tuple(setups)
+        self.constants = bad_pix or bad_pix_constants(sequence)
+        half_step = sequence.dsi_windows.step_us // 2
+        self.max_dt_us = config.gt_max_dt_us if config.gt_max_dt_us is not None else half_step
+        self._argmax_configs = {
+            f: ArgmaxDepthConfig(pixel_filter(f, sequence.dataset), config.max_confidence, config.median_size)
+            for f in FILTERS
+        }
+        self._device_nets: dict[int, torch.nn.Module] = {}
+        # reference time -> (setup, method, filter) -> (estimates, GT at them): the pool, per window
+        self._pooled: dict[int, dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray]]] = {}
+        self.timings_s = {"dsi": 0.0, "argmax": 0.0, "derdnet": 0.0}
+
+    def ground_truth(self, t_ref_us: int) -> tuple[int, np.ndarray] | None:
+        """(t_gt, (H, W) float32 GT depth [m]) of a window, None when no GT lies within ``max_dt_us``."""
+        found = self.sequence.depth_gt.nearest(int(t_ref_us), self.max_dt_us)
+        return None if found is None else (int(found[0]), np.asarray(found[1], np.float32))
+
+    def evaluated(self, t_ref_us: int) -> bool:
+        return int(t_ref_us) in self._pooled
+
+    @property
+    def windows_us(self) -> tuple[int, ...]:
+        """Reference times of every window evaluated so far, in time order."""
+        return tuple(sorted(self._pooled))
+
+    def evaluate(self, window: WindowDsi, gt: tuple[int, np.ndarray]) -> WindowMaps:
+        """Every method on one window (pooled under its reference time) and the window's maps.
+
+        Raises:
+            InputError: DSIs on other planes than the evaluator's, GT of another size.
+        """
+        a, b = window.grid.planes, self.planes
+        if (a.zmin_m, a.zmax_m, a.num_planes, a.spacing) != (b.zmin_m, b.zmax_m, b.num_planes, b.spacing):
+            raise InputError(
+                f"{self.sequence.name}: the window at {window.t_ref_us / 1e6:.6f} s has "
+                f"{window.grid.planes}, the comparison {self.planes}"
+            )
+        t_gt, gt_m = gt
+        if gt_m.shape != window.grid.camera.shape_hw:
+            raise InputError(
+                f"{self.sequence.name}: ground truth at {t_gt / 1e6:.6f} s is {gt_m.shape}, the DSI images "
+                f"are (H, W) = {window.grid.camera.shape_hw}"
+            )
+        config = self.config
+        dsis = {"stereo": window.fused, "monocular": window.per_camera["left"]}
+        maps = WindowMaps(int(window.t_ref_us), window.grid.T_world_rv, window.grid.camera, gt_m, {}, {}, {})
+        pooled = self._pooled.setdefault(int(window.t_ref_us), {})
+        for cameras in self.setups:
+            dsi = dsis[cameras]
+            groups = {k: self.weights.members(cameras, k) for k in ("single", "multi")}
+            t0 = time.perf_counter()
+            by_filter, masks = {}, {}
+            for f in FILTERS:
+                argmax = argmax_depth(dsi, self._argmax_configs[f])
+                by_filter[f] = {"argmax": argmax.depth_m, "argmax_mf": morphological_filter(argmax).depth_m}
+                masks[f] = selection_mask(
+                    dsi.votes, self._argmax_configs[f].pixel_filter, max_confidence=config.max_confidence
+                )
+                maps.confidence[cameras] = argmax.confidence
+                maps.selection[(cameras, f)] = masks[f]
+            t1 = time.perf_counter()
+            for f, derd in _derdnet_maps(dsi, masks, groups, config, self._device_nets).items():
+                by_filter[f].update(derd)
+            self.timings_s["argmax"] += t1 - t0
+            self.timings_s["derdnet"] += time.perf_counter() - t1
+            for f in FILTERS:
+                for method in METHODS:
+                    if method in by_filter[f]:
+                        depth = by_filter[f][method]
+                        has = np.isfinite(depth)
+                        pooled[(cameras, method, f)] = (depth[has], gt_m[has])
+                        maps.depth_m[(cameras, method, f)] = depth
+        return maps
+
+    def result(
+        self, windows_us: SequenceOf[int], skipped_us: SequenceOf[int] = (), maps: SequenceOf[WindowMaps] = ()
+    ) -> DepthComparison:
+        """The metrics pooled over ``windows_us`` (each evaluated before), in that order.
+
+        Raises:
+            InputError: no window; ConfigError: a window that was never evaluated.
+        """
+        missing = [t for t in windows_us if int(t) not in self._pooled]
+        if missing:
+            raise ConfigError(f"windows at {[t / 1e6 for t in missing]} s were never evaluated")
+        if not windows_us:
+            raise InputError(f"{self.sequence.name}: no window with ground truth to evaluate")
+        order = [(c, m, f) for c in self.setups for m in METHODS for f in FILTERS]
+        metrics = {}
+        for key in order:
+            parts = [self._pooled[int(t)][key] for t in windows_us if key in self._pooled[int(t)]]
+            if parts:
+                estimates = np.concatenate([p[0] for p in parts])
+                truths = np.concatenate([p[1] for p in parts])
+                metrics[key] = compute_depth_metrics(estimates, truths, self.constants, int(estimates.size))
+        return DepthComparison(
+            sequence=self.sequence.name,
+            dataset=self.sequence.dataset,
+            planes=self.planes,
+            config=self.config,
+            bad_pix=self.constants,
+            windows_us=tuple(int(t) for t in windows_us),
+            skipped_us=tuple(int(t) for t in skipped_us),
+            metrics=metrics,
+            weights=self.weights.sources(),
+            maps=tuple(maps),
+            timings_s=dict(self.timings_s),
+        )
+
+
+def comparison_dsi_config(config: ComparisonConfig, setups: SequenceOf[str]) -> DsiConfig:
+    """The window DSIs the comparison evaluates (fused stereo when ``"stereo"`` is among the setups)."""
+    return DsiConfig(
+        num_planes=config.num_planes,
+        voting=config.voting,
+        fusion=config.fusion,
+        cameras="stereo" if "stereo" in setups else "left",
+    )
+
+
+def comparison_setups(sequence: Sequence, camera_setups: SequenceOf[str] | None) -> tuple[str, ...]:
+    """The requested camera setups the rig supports (all by default)."""
+    setups = tuple(camera_setups) if camera_setups is not None else CAMERA_SETUPS
+    if not sequence.rig.is_stereo:
+        setups = tuple(s for s in setups if s != "stereo")
+    unknown = sorted(set(setups) - set(CAMERA_SETUPS))
+    if unknown or not setups:
+        raise ConfigError(f"camera setups must be a non-empty subset of {CAMERA_SETUPS}, got {setups!r}")
+    return setups
+
+
 def run_depth_comparison(
     sequence: Sequence,
     weights: ComparisonWeights,
@@ -518,6 +682,7 @@ def run_depth_comparison(
     bad_pix: StereoConstants | None = None,
     progress: bool = False,
     on_window: Callable[[WindowMaps], None] | None = None,
+    evaluator: WindowEvaluator | None = None,
 ) -> DepthComparison:
     """Evaluate the paper's methods on the protocol windows of a sequence.
 
@@ -534,6 +699,9 @@ def run_depth_comparison(
         progress: show a progress bar over windows.
         on_window: called with every evaluated window's maps as soon as they are made (e.g. to write
             them to disk), whether or not they are kept.
+        evaluator: one made for this sequence, weights, config and setups that has evaluated some
+            windows already (their DSIs built with the sequence's poses); those windows are pooled as
+            they are, not built again, and ``on_window`` is not called for them.
 
     Returns:
         the pooled metrics of every (setup, method, filter) and the kept maps.
@@ -543,123 +711,43 @@ def run_depth_comparison(
         ConfigError: invalid settings or weights.
     """
     config = config or ComparisonConfig()
-    setups = tuple(camera_setups) if camera_setups is not None else CAMERA_SETUPS
-    if not sequence.rig.is_stereo:
-        setups = tuple(s for s in setups if s != "stereo")
-    unknown = sorted(set(setups) - set(CAMERA_SETUPS))
-    if unknown or not setups:
-        raise ConfigError(f"camera setups must be a non-empty subset of {CAMERA_SETUPS}, got {setups!r}")
+    setups = comparison_setups(sequence, camera_setups)
     if sequence.depth_gt is None or len(sequence.depth_gt) == 0:
         raise InputError(f"{sequence.name} has no ground-truth depth; the comparison needs it")
     resolve_device(config.device)
-    builder = WindowDsiBuilder(
-        sequence,
-        DsiConfig(
-            num_planes=config.num_planes,
-            voting=config.voting,
-            fusion=config.fusion,
-            cameras="stereo" if "stereo" in setups else "left",
-        ),
-    )
-    check_weights(weights, builder.planes, setups)
+    builder = WindowDsiBuilder(sequence, comparison_dsi_config(config, setups))
+    if evaluator is None:
+        evaluator = WindowEvaluator(sequence, weights, builder.planes, config, setups, bad_pix)
     times = _window_times(builder, time_range_us, max_windows)
-    constants = bad_pix or bad_pix_constants(sequence)
-    max_dt = config.gt_max_dt_us if config.gt_max_dt_us is not None else sequence.dsi_windows.step_us // 2
-    argmax_configs = {
-        f: ArgmaxDepthConfig(pixel_filter(f, sequence.dataset), config.max_confidence, config.median_size)
-        for f in FILTERS
-    }
     if not isinstance(keep_maps, int) or keep_maps < 0:
         raise ConfigError(f"keep_maps must be a non-negative integer, got {keep_maps!r}")
     keep = {int(i) for i in np.linspace(0, len(times) - 1, min(keep_maps, len(times))).round()}
-
-    estimates: dict[tuple[str, str, str], list[np.ndarray]] = {}
-    truths: dict[tuple[str, str, str], list[np.ndarray]] = {}
-    points: dict[tuple[str, str, str], int] = {}
     evaluated, skipped, kept = [], [], []
-    timings = {"dsi": 0.0, "argmax": 0.0, "derdnet": 0.0}
-    device_nets: dict[int, torch.nn.Module] = {}
     with thread_limit(config.num_threads):
         bar = tqdm(times, desc=f"depth comparison {sequence.name}", unit="window", disable=not progress)
         for index, t_ref in enumerate(bar):
-            found = sequence.depth_gt.nearest(int(t_ref), max_dt)
-            if found is None:
-                skipped.append(int(t_ref))
+            t_ref = int(t_ref)
+            gt = evaluator.ground_truth(t_ref)
+            if gt is None:
+                skipped.append(t_ref)
                 continue
-            gt = np.asarray(found[1], np.float32)
+            evaluated.append(t_ref)
+            if evaluator.evaluated(t_ref):
+                continue
             t0 = time.perf_counter()
-            window = builder.build(int(t_ref))
-            timings["dsi"] += time.perf_counter() - t0
-            if gt.shape != window.grid.camera.shape_hw:
-                raise InputError(
-                    f"{sequence.name}: ground truth at {found[0] / 1e6:.6f} s is {gt.shape}, the DSI images "
-                    f"are (H, W) = {window.grid.camera.shape_hw}"
-                )
-            dsis = {"stereo": window.fused, "monocular": window.per_camera["left"]}
-            maps = WindowMaps(int(t_ref), window.grid.T_world_rv, window.grid.camera, gt, {}, {}, {})
-            for cameras in setups:
-                dsi = dsis[cameras]
-                groups = {k: weights.members(cameras, k) for k in ("single", "multi")}
-                t0 = time.perf_counter()
-                by_filter, masks = {}, {}
-                for f in FILTERS:
-                    argmax = argmax_depth(dsi, argmax_configs[f])
-                    by_filter[f] = {
-                        "argmax": argmax.depth_m,
-                        "argmax_mf": morphological_filter(argmax).depth_m,
-                    }
-                    masks[f] = selection_mask(
-                        dsi.votes, argmax_configs[f].pixel_filter, max_confidence=config.max_confidence
-                    )
-                    maps.confidence[cameras] = argmax.confidence
-                    maps.selection[(cameras, f)] = masks[f]
-                t1 = time.perf_counter()
-                for f, derd in _derdnet_maps(dsi, masks, groups, config, device_nets).items():
-                    by_filter[f].update(derd)
-                timings["argmax"] += t1 - t0
-                timings["derdnet"] += time.perf_counter() - t1
-                for f in FILTERS:
-                    depth = by_filter[f]
-                    for method in METHODS:
-                        if method not in depth:
-                            continue
-                        key = (cameras, method, f)
-                        has = np.isfinite(depth[method])
-                        estimates.setdefault(key, []).append(depth[method][has])
-                        truths.setdefault(key, []).append(gt[has])
-                        points[key] = points.get(key, 0) + int(np.count_nonzero(has))
-                        maps.depth_m[key] = depth[method]
+            window = builder.build(t_ref)
+            evaluator.timings_s["dsi"] += time.perf_counter() - t0
+            maps = evaluator.evaluate(window, gt)
             if on_window is not None:
                 on_window(maps)
             if index in keep:
                 kept.append(maps)
-            evaluated.append(int(t_ref))
     if not evaluated:
         raise InputError(
             f"{sequence.name}: none of the {len(times)} window(s) has ground truth within "
-            f"{max_dt / 1e6:g} s of its reference time"
+            f"{evaluator.max_dt_us / 1e6:g} s of its reference time"
         )
-    order = [(c, m, f) for c in setups for m in METHODS for f in FILTERS]
-    metrics = {
-        key: compute_depth_metrics(
-            np.concatenate(estimates[key]), np.concatenate(truths[key]), constants, points[key]
-        )
-        for key in order
-        if key in estimates
-    }
-    return DepthComparison(
-        sequence=sequence.name,
-        dataset=sequence.dataset,
-        planes=builder.planes,
-        config=config,
-        bad_pix=constants,
-        windows_us=tuple(evaluated),
-        skipped_us=tuple(skipped),
-        metrics=metrics,
-        weights=weights.sources(),
-        maps=tuple(kept),
-        timings_s=timings,
-    )
+    return evaluator.result(evaluated, skipped, kept)
 
 
 # The paper's column headers (Tables 2, 8, 9), in evaluation.metric_cells' order.

@@ -12,6 +12,7 @@ Map sources:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from collections.abc import Sequence as SequenceOf
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -30,7 +31,7 @@ from mapping.dsi import Dsi
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
 from slam.observer import NullObserver, SlamObserver, keyframe_view, pose_update
-from slam.window_dsi import DsiConfig, WindowDsiBuilder
+from slam.window_dsi import DsiConfig, WindowDsi, WindowDsiBuilder
 from tracking.event_image import splat_bilinear, undistort_events
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult
 
@@ -215,11 +216,15 @@ def run_offline_tracking(
     derdnet: SequenceOf[DerdNetCheckpoint] = (),
     progress: bool = False,
     observer: SlamObserver | None = None,
+    keyframe_mapper: Callable[[WindowDsi], SemiDenseDepth] | None = None,
 ) -> OfflineTrackingResult:
     """Track the left camera through the sequence against keyframe maps built on GT poses.
 
     ``derdnet`` is the ensemble whose depth builds the maps when ``config.map_source == "derdnet"``;
     ``observer`` hears about every keyframe, local map and pose (see :mod:`slam.observer`).
+    ``keyframe_mapper`` (``"argmax"`` / ``"derdnet"`` maps only) makes each keyframe's depth from its
+    window DSIs instead of :func:`keyframe_depth`, e.g. :class:`slam.reprojection.GtPoseWindows`, which
+    evaluates the same DSIs for the reprojection experiment's ground-truth-pose rows on the way.
 
     The tracker starts at the GT pose and velocity (over the next 10 ms) of the first keyframe, as
     ES-PTAM bootstraps from GT; every keyframe is added to the local map when the tracked time
@@ -249,6 +254,8 @@ def run_offline_tracking(
     if config.map_source == "derdnet" and not derdnet:
         raise ConfigError("map_source='derdnet' needs the DERD-Net ensemble (derdnet=...)")
     if config.map_source == "gt":
+        if keyframe_mapper is not None:
+            raise ConfigError("a keyframe_mapper makes maps from DSIs; map_source='gt' builds none")
         if sequence.depth_gt is None:
             raise InputError(f"sequence {sequence.name!r} has no ground-truth depth; use map_source='argmax'")
         key_times = sequence.depth_gt.t_us[(sequence.depth_gt.t_us >= t0) & (sequence.depth_gt.t_us < t1)]
@@ -283,11 +290,15 @@ def run_offline_tracking(
         if builder is None:
             kf = gt_depth_keyframe(sequence, t_key, config.gt_mask_half_window_us, table=left_table)
         else:
-            fused = builder.build(t_key).fused
-            kf = Keyframe(
-                t_key,
-                keyframe_depth(fused, config.map_source, config.pixel_filter, sequence.dataset, derdnet),
-            )
+            window = builder.build(t_key)
+            fused = window.fused
+            if keyframe_mapper is not None:
+                depth = keyframe_mapper(window)
+            else:
+                depth = keyframe_depth(
+                    fused, config.map_source, config.pixel_filter, sequence.dataset, derdnet
+                )
+            kf = Keyframe(t_key, depth)
         local_map.add_keyframe(kf)
         tracker.set_map(local_map.points)
         if fused is not None:

@@ -5,6 +5,10 @@ For each pose source the sequence's DSIs are rebuilt along that trajectory (refe
 and MC-EMVS argmax and DERD-Net depth are compared with the ground-truth depth at the same times. The
 relative change of each metric with respect to the ground-truth-pose run says how much the pose
 errors cost in depth.
+
+After offline tracking with DERD-Net maps the ground-truth-pose DSIs exist already: they are the
+keyframes' own. :class:`GtPoseWindows`, the tracker's keyframe mapper, evaluates them as they are
+built, so the ``gt`` rows cost no DSI and no network run of their own.
 """
 
 from __future__ import annotations
@@ -17,14 +21,19 @@ from dataclasses import dataclass
 from core.errors import InputError
 from evaluation.depth_metrics import DepthMetrics
 from geometry.trajectory import Trajectory, format_time_range_s
+from mapping import DepthPlanes, SemiDenseDepth
 from sequences.sequence import Sequence
 from slam.depth_comparison import (
     ComparisonConfig,
     ComparisonWeights,
     DepthComparison,
+    WindowEvaluator,
     WindowMaps,
+    comparison_dsi_config,
     run_depth_comparison,
 )
+from slam.offline_tracking import keyframe_depth
+from slam.window_dsi import DsiConfig, WindowDsi
 
 # report.json names of the comparison's methods (the ensemble when there is one, else the member)
 REPORT_METHODS = {
@@ -65,6 +74,59 @@ class PoseSourceDepth:
         return out
 
 
+class GtPoseWindows:
+    """The ground-truth-pose rows of the reprojection experiment, made from the offline keyframes' DSIs.
+
+    Pass it to :func:`slam.offline_tracking.run_offline_tracking` as ``keyframe_mapper`` (with
+    ``dsi=gt_windows.dsi_config``): every keyframe window with ground truth is evaluated once, all
+    methods and both filters, and the keyframe map is the DERD-Net depth of ``map_filter`` from that
+    same network run. Then pass ``{"gt": gt_windows.evaluator}`` to :func:`depth_by_pose_source`.
+
+    Args:
+        sequence: the sequence (its own poses build the keyframe DSIs).
+        weights: one DERD-Net ensemble, single-pixel (``single``) or multi-pixel (``multi``).
+        config: the comparison's settings (the same as for the other pose sources).
+        cameras: ``"stereo"`` or ``"monocular"``.
+        map_filter: the keyframe maps' pixel filter (``"orig"`` or ``"denser"``).
+        on_window: called with ("gt", maps) for every evaluated window.
+    """
+
+    def __init__(
+        self,
+        sequence: Sequence,
+        weights: ComparisonWeights,
+        *,
+        config: ComparisonConfig,
+        cameras: str,
+        map_filter: str,
+        on_window: Callable[[str, WindowMaps], None] | None = None,
+    ) -> None:
+        self.weights = dataclasses.replace(weights, multi=()) if weights.single else weights
+        self.dsi_config: DsiConfig = comparison_dsi_config(config, (cameras,))
+        planes = DepthPlanes(*sequence.depth_range_m, config.num_planes)
+        self.evaluator = WindowEvaluator(sequence, self.weights, planes, config, (cameras,))
+        self.sequence, self.cameras, self.map_filter = sequence, cameras, map_filter
+        self.on_window = on_window
+
+    def __call__(self, window: WindowDsi) -> SemiDenseDepth:
+        """The keyframe depth of a window (evaluated for the ``gt`` rows when it has ground truth)."""
+        nets = self.weights.single or self.weights.multi
+        dsi = window.fused if self.cameras == "stereo" else window.per_camera["left"]
+        gt = self.evaluator.ground_truth(window.t_ref_us)
+        if gt is None:
+            return keyframe_depth(dsi, "derdnet", self.map_filter, self.sequence.dataset, nets)
+        self.evaluator.timings_s["dsi"] += sum(window.timings_s.values())
+        maps = self.evaluator.evaluate(window, gt)
+        if self.on_window is not None:
+            self.on_window("gt", maps)
+        method = next(
+            m for m in REPORT_METHODS["derdnet"] if (self.cameras, m, self.map_filter) in maps.depth_m
+        )
+        depth = maps.depth_m[(self.cameras, method, self.map_filter)]
+        grid = window.grid
+        return SemiDenseDepth(depth, maps.confidence[self.cameras], grid.camera, grid.T_world_rv)
+
+
 def _check_covers(trajectory: Trajectory, sequence: Sequence, source: str) -> None:
     t0, t1 = sequence.time_range_us
     if trajectory.end_us < t0 or trajectory.start_us > t1:
@@ -85,6 +147,7 @@ def depth_by_pose_source(
     max_windows: int | None = None,
     progress: bool = False,
     on_window: Callable[[str, WindowMaps], None] | None = None,
+    evaluators: dict[str, WindowEvaluator] | None = None,
 ) -> PoseSourceDepth:
     """Run the depth comparison once per pose source on the windows all sources cover.
 
@@ -95,7 +158,10 @@ def depth_by_pose_source(
             ``single`` is empty (multi-pixel maps).
         cameras: ``"stereo"`` or ``"monocular"``.
         time_range_us: restrict the windows; by default the span every source covers.
-        on_window: called with (pose source, maps) for every evaluated window.
+        on_window: called with (pose source, maps) for every window evaluated here.
+        evaluators: per pose source, an evaluator that holds some of its windows already (e.g.
+            :attr:`GtPoseWindows.evaluator`); those are pooled, not rebuilt. The same ``config``,
+            ``cameras`` and weights must have made it.
     """
     for source, trajectory in poses.items():
         _check_covers(trajectory, sequence, source)
@@ -115,6 +181,7 @@ def depth_by_pose_source(
             camera_setups=(cameras,),
             progress=progress,
             on_window=None if on_window is None else functools.partial(on_window, source),
+            evaluator=(evaluators or {}).get(source),
         )
         comparisons[source] = result
         by_method: dict[str, dict[str, DepthMetrics]] = {}

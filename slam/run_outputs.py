@@ -106,6 +106,11 @@ class WindowWriter:
         self.cameras = cameras
         self.bad_pix = bad_pix
 
+    def discard(self, pose_source: str, t_us: int) -> None:
+        """Remove a window written before (one the comparison ended up not pooling)."""
+        for suffix in (".npz", ".ply"):
+            (self.folder / pose_source / f"{int(t_us)}{suffix}").unlink(missing_ok=True)
+
     def __call__(self, pose_source: str, maps: WindowMaps) -> None:
         out = self.folder / pose_source
         out.mkdir(parents=True, exist_ok=True)

@@ -39,6 +39,7 @@ def build_report(
         depth_full: all ten metrics, same nesting
         figures: {depth_comparison: {file, t_us: the window shown}}
         timing_s: {total, <pose source>.dsi, <pose source>.argmax, <pose source>.derdnet, tracking, mapping}
+                  (gt.* is part of mapping when the keyframe windows served both, see GtPoseWindows)
     """
     full = depth.to_dict()
     short = {

@@ -55,7 +55,7 @@ from slam.depth_comparison import (
 from slam.observer import NullObserver, ObserverGroup
 from slam.offline_tracking import OfflineTrackingConfig, OfflineTrackingResult, run_offline_tracking
 from slam.online_slam import OnlineConfig, OnlineResult, run_online
-from slam.reprojection import depth_by_pose_source
+from slam.reprojection import GtPoseWindows, depth_by_pose_source
 from slam.run_folder import run_folder
 from slam.run_outputs import WINDOWS, KeyframeWriter, WindowWriter
 from slam.run_report import DEPTH_FIGURE, build_report, report_markdown, tracking_markdown, tracking_report
@@ -152,15 +152,20 @@ def _parser() -> argparse.ArgumentParser:
         "--precision",
         choices=["float32", "bfloat16"],
         default="float32",
-        help="DERD-Net arithmetic of the depth comparison (bfloat16: ~1.5x faster with AMX, mm changes)",
+        help="DERD-Net arithmetic of the depth comparison and of the reprojection run's keyframe maps "
+        "(bfloat16: ~1.5x faster with AMX, mm changes)",
     )
     return parser
 
 
 def track(
-    seq, args: argparse.Namespace, weights: ComparisonWeights, time_range, observer=None
+    seq, args: argparse.Namespace, weights: ComparisonWeights, time_range, observer=None, gt_windows=None
 ) -> OfflineTrackingResult | OnlineResult:
-    """Offline (maps on GT poses) or online (maps from tracked poses after a GT bootstrap) tracking."""
+    """Offline (maps on GT poses) or online (maps from tracked poses after a GT bootstrap) tracking.
+
+    ``gt_windows`` (offline, DERD-Net maps): a :class:`~slam.reprojection.GtPoseWindows` that makes the
+    keyframe maps and evaluates their windows for the reprojection table on the way.
+    """
     options = {
         "map_source": args.map_source,
         "pixel_filter": args.filter,
@@ -172,8 +177,15 @@ def track(
     nets = _map_networks(weights)
     if args.mode == "online":
         return run_online(seq, OnlineConfig(**options), derdnet=nets, progress=True, observer=observer)
+    if gt_windows is not None:
+        options["dsi"] = gt_windows.dsi_config
     return run_offline_tracking(
-        seq, OfflineTrackingConfig(**options), derdnet=nets, progress=True, observer=observer
+        seq,
+        OfflineTrackingConfig(**options),
+        derdnet=nets,
+        progress=True,
+        observer=observer,
+        keyframe_mapper=gt_windows,
     )
 
 
@@ -288,15 +300,32 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
         tracking = None
         viewer = make_observer(args, out / "recording.rrd", observer_factory)
         observer = ObserverGroup(KeyframeWriter(out), viewer)
+        comparison = ComparisonConfig(
+            num_planes=args.num_planes, num_threads=args.threads, device=args.device, precision=args.precision
+        )
+        writer = WindowWriter(out, _cameras(args), bad_pix_constants(seq))
+        gt_windows = None
+        if args.mode == "reprojection" and map_poses is None and args.map_source == "derdnet":
+            gt_windows = GtPoseWindows(
+                seq,
+                weights,
+                config=comparison,
+                cameras=_cameras(args),
+                map_filter=args.filter,
+                on_window=writer,
+            )
         if map_poses is None:
-            tracking = track(seq, args, weights, time_range, observer)
+            tracking = track(seq, args, weights, time_range, observer, gt_windows)
             map_poses = tracked_trajectory(tracking)
         observer.on_finish(map_poses, {"sequence": seq.name, "mode": args.mode})
         if args.mode in ("offline", "online"):
             report = _finish_offline(args, seq, out, tracking, map_poses, alignment, started)
             markdown = tracking_markdown(report)
         else:
-            report = _finish_reprojection(args, seq, out, weights, tracking, map_poses, alignment, time_range)
+            report = _finish_reprojection(
+                args, seq, out, weights, tracking, map_poses, alignment, time_range,
+                comparison=comparison, writer=writer, gt_windows=gt_windows,
+            )  # fmt: skip
             report["timing_s"]["total"] = time.perf_counter() - started
             markdown = report_markdown(report)
         (out / "report.json").write_text(json.dumps(report, indent=2))
@@ -306,21 +335,41 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
     return 0
 
 
-def _finish_reprojection(args, seq, out: Path, weights, tracking, map_poses, alignment, time_range) -> dict:
-    """Depth from DSIs on GT and on ``map_poses``: the report, with every window written to ``out``."""
+def _finish_reprojection(
+    args,
+    seq,
+    out: Path,
+    weights,
+    tracking,
+    map_poses,
+    alignment,
+    time_range,
+    *,
+    comparison,
+    writer,
+    gt_windows,
+) -> dict:
+    """Depth from DSIs on GT and on ``map_poses``: the report, with every window written by ``writer``.
+
+    ``gt_windows`` (a :class:`~slam.reprojection.GtPoseWindows` or None) holds the GT-pose windows the
+    offline tracker evaluated already.
+    """
+    evaluators = {} if gt_windows is None else {"gt": gt_windows.evaluator}
     depth = depth_by_pose_source(
         seq,
         {"gt": seq.trajectory, "tracked": map_poses},
         weights,
-        config=ComparisonConfig(
-            num_planes=args.num_planes, num_threads=args.threads, device=args.device, precision=args.precision
-        ),
+        config=comparison,
         cameras=_cameras(args),
         time_range_us=time_range,
         max_windows=args.max_windows,
         progress=True,
-        on_window=WindowWriter(out, _cameras(args), bad_pix_constants(seq)),
+        on_window=writer,
+        evaluators=evaluators,
     )
+    if gt_windows is not None:  # keyframe windows outside the tracked span are not in the table
+        for t_us in set(gt_windows.evaluator.windows_us) - set(depth.comparisons["gt"].windows_us):
+            writer.discard("gt", t_us)
     windows = depth.comparisons["tracked"].windows_us
     window_us = (windows[0], windows[-1])
     figure_t_us = write_depth_grid(out / WINDOWS, *seq.depth_range_m, out / DEPTH_FIGURE)

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from slam.cli.run import main
 
 
@@ -122,3 +124,30 @@ def test_offline_run_records_keyframes_and_poses(small_street_root, tmp_path):
     args = ["--sequence", str(small_street_root), "--mode", "offline", "--map-source", "argmax", "--rerun"]
     assert command([*args, "--threads", "1", "--out", str(out)]) == 0
     assert (out / "recording.rrd").stat().st_size > 10_000
+
+
+def test_reprojection_on_derdnet_keyframes_reuses_their_gt_windows(small_street_long_root, tmp_path):
+    """The default pipeline's gt rows come from the keyframe windows; they must equal a run that builds
+    the gt windows afresh (--map-poses with the same tracked poses), and only pooled windows are kept."""
+    base = ["--sequence", str(small_street_long_root), "--threads", "1", "--max-windows", "2"]
+    tracked = tmp_path / "tracked"
+    assert main([*base, "--out", str(tracked)]) == 0
+    report = json.loads((tracked / "report.json").read_text())
+    stems = {s: sorted(p.stem for p in (tracked / "windows" / s).glob("*.npz")) for s in ("gt", "tracked")}
+    assert len(stems["gt"]) == 2 and stems["gt"] == stems["tracked"]
+    assert len(list((tracked / "keyframes").glob("*.npz"))) > 2  # more keyframe windows than pooled ones
+    fresh = tmp_path / "fresh"
+    estimate = tracked / "trajectories" / "estimate.tum"
+    assert main([*base, "--map-poses", str(estimate), "--out", str(fresh)]) == 0
+    again = json.loads((fresh / "report.json").read_text())
+    for method in ("mcemvs", "derdnet"):
+        for f in ("orig", "denser"):
+            for key, value in report["depth"]["gt"][method][f].items():
+                assert again["depth"]["gt"][method][f][key] == pytest.approx(value, rel=1e-9), (
+                    method,
+                    f,
+                    key,
+                )
+            assert again["depth"]["tracked"][method][f]["n_points"] == pytest.approx(
+                report["depth"]["tracked"][method][f]["n_points"], rel=1e-3
+            )

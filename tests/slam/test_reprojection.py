@@ -1,5 +1,6 @@
 """The reprojection experiment: the same events with other poses, depth against GT, relative change."""
 
+import numpy as np
 import pytest
 import torch
 from test_depth_comparison import CONFIG, tiny_checkpoint
@@ -8,7 +9,9 @@ from core.errors import InputError
 from geometry.trajectory import Trajectory
 from sequences.dsec.sequence import open_dsec_sequence
 from slam.depth_comparison import ComparisonWeights, run_depth_comparison
-from slam.reprojection import depth_by_pose_source
+from slam.offline_tracking import keyframe_depth
+from slam.reprojection import GtPoseWindows, depth_by_pose_source
+from slam.window_dsi import WindowDsiBuilder
 
 
 @pytest.fixture(scope="module")
@@ -63,3 +66,42 @@ def test_poses_on_another_clock_are_refused(street, weights):
     shifted = Trajectory(street.trajectory.t_us + 100_000_000, street.trajectory.T_world_body)
     with pytest.raises(InputError, match="sequence clock"):
         depth_by_pose_source(street, {"gt": street.trajectory, "est": shifted}, weights, config=CONFIG)
+
+
+def test_keyframe_windows_serve_the_gt_rows_without_changing_them(street, weights):
+    """GtPoseWindows: the keyframe map is the plain DERD-Net keyframe depth, and the gt rows pooled from
+    keyframe windows equal a fresh comparison's, windows beyond the table's span left out."""
+    same = Trajectory(street.trajectory.t_us, street.trajectory.T_world_body.copy())
+    written = []
+    gt_windows = GtPoseWindows(
+        street,
+        weights,
+        config=CONFIG,
+        cameras="stereo",
+        map_filter="orig",
+        on_window=lambda *a: written.append(a),
+    )
+    builder = WindowDsiBuilder(street, gt_windows.dsi_config)
+    times = builder.reference_times()[:3]
+    for t in times:
+        window = builder.build(int(t))
+        depth = gt_windows(window)
+        plain = keyframe_depth(window.fused, "derdnet", "orig", street.dataset, weights.single)
+        np.testing.assert_array_equal(np.isfinite(depth.depth_m), np.isfinite(plain.depth_m))
+        np.testing.assert_allclose(depth.depth_m, plain.depth_m, rtol=1e-6, equal_nan=True)
+        np.testing.assert_array_equal(depth.confidence, plain.confidence)
+        np.testing.assert_array_equal(depth.T_world_rv, plain.T_world_rv)
+    assert [w[0] for w in written] == ["gt"] * 3 and gt_windows.evaluator.windows_us == tuple(times)
+
+    fresh = depth_by_pose_source(
+        street, {"gt": street.trajectory, "copy": same}, weights, config=CONFIG, max_windows=2
+    )
+    calls = []
+    reused = depth_by_pose_source(
+        street, {"gt": street.trajectory, "copy": same}, weights, config=CONFIG, max_windows=2,
+        evaluators={"gt": gt_windows.evaluator}, on_window=lambda source, maps: calls.append(source),
+    )  # fmt: skip
+    assert calls == ["copy", "copy"]  # the gt windows were not built again
+    assert reused.comparisons["gt"].windows_us == tuple(times[:2])
+    assert reused.metrics["gt"] == fresh.metrics["gt"]  # the third keyframe window is not pooled
+    assert reused.metrics["copy"] == fresh.metrics["copy"]
