@@ -50,7 +50,7 @@ class ArgmaxDepthConfig:
         return max(self.median_size // 2, 1)
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def _masked_lower_median(index: np.ndarray, mask: np.ndarray, radius: int, out: np.ndarray) -> None:
     height, width = index.shape
     window = 2 * radius + 1

@@ -22,7 +22,7 @@ HARMONIC_EPS = np.float32(0.1)
 def _voxelwise(op: Callable[[float, float], float]):
     """A parallel numba kernel applying ``op`` to every voxel of two equally shaped flat volumes."""
 
-    @numba.njit(parallel=True, cache=False)
+    @numba.njit(parallel=True, nogil=True, cache=False)
     def kernel(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
         for i in numba.prange(u.shape[0]):
             out[i] = op(u[i], v[i])
@@ -90,7 +90,7 @@ def fuse_two(u: np.ndarray, v: np.ndarray, method: FusionMethod = "harmonic") ->
     return out
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def _harmonic_next(fused: np.ndarray, w: np.ndarray, n: int, out: np.ndarray) -> None:
     # MC-EMVS harmonicMeanTwoGrids(g, n): a = h / (n - 1), then n a w / (a + w + eps).
     for i in numba.prange(fused.shape[0]):

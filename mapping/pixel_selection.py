@@ -60,7 +60,7 @@ def pixel_filter(name: FilterName, dataset: DatasetKind) -> PixelFilter:
         ) from None
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def _max_and_argmax(votes: np.ndarray, conf: np.ndarray, index: np.ndarray) -> None:
     num_planes, height, width = votes.shape
     for y in numba.prange(height):

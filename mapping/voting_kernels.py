@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def warp_to_reference_plane(
     x: np.ndarray,
     y: np.ndarray,
@@ -51,7 +51,7 @@ def warp_to_reference_plane(
             out_y0[e] = (h[1, 0] * u + h[1, 1] * v + h[1, 2]) / w
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _max_packet_length(packet_starts: np.ndarray) -> int:
     longest = 0
     for p in range(packet_starts.shape[0] - 1):
@@ -59,7 +59,7 @@ def _max_packet_length(packet_starts: np.ndarray) -> int:
     return longest
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def vote_bilinear(
     x0: np.ndarray,
     y0: np.ndarray,
@@ -126,7 +126,7 @@ def vote_bilinear(
                 plane[r, c] += padded[r * stride + c]
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def vote_nearest(
     x0: np.ndarray,
     y0: np.ndarray,

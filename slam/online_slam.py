@@ -7,15 +7,27 @@ keyframe is made when the camera has moved far enough relative to the scene dept
 depth of the last keyframe above ``keyframe_baseline_ratio``) or the local map covers too little of
 the current view, and its DSI is built along the tracked trajectory (DSEC's reference view at the
 window end only needs past poses).
+
+Mapping can run beside tracking, as ES-PTAM's mapping thread does: with ``parallel_mapping`` one
+mapping worker builds the keyframe (DSI and depth) while the tracker goes on against the old map.
+The new keyframe enters the local map at a fixed point of the SEQUENCE time, ``map_latency_windows``
+windows after the keyframe time (the tracker waits there when the mapper is late), so a run's poses
+never depend on how fast the machine is, and parallel and sequential mapping give the same poses.
+The numba kernels of both sides release the GIL, so the two threads use two cores.
 """
 
 from __future__ import annotations
 
+import functools
+import logging
 import time
+from collections.abc import Callable
 from collections.abc import Sequence as SequenceOf
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+import numba
 import numpy as np
 from tqdm import tqdm
 
@@ -32,6 +44,17 @@ from slam.offline_tracking import TrackingCounts, gt_start, keyframe_depth, trac
 from slam.window_dsi import DsiConfig, WindowDsiBuilder
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult
 
+log = logging.getLogger(__name__)
+
+
+def numba_runs_in_two_threads() -> bool:
+    """False with numba's ``workqueue`` threading layer (no OpenMP / TBB), whose parallel kernels must
+    not run from two Python threads at once; call it after some parallel kernel has run."""
+    try:
+        return numba.threading_layer() != "workqueue"
+    except ValueError:  # no parallel kernel ran yet: nothing known, nothing to protect
+        return True
+
 
 @dataclass(frozen=True)
 class OnlineConfig:
@@ -42,7 +65,11 @@ class OnlineConfig:
         pixel_filter: pixel selection of DERD-Net maps.
         keyframe_baseline_ratio: distance moved since the last keyframe / its median depth that
             triggers a new keyframe.
-        min_coverage: a new keyframe also when the local map covers less of the view than this.
+        min_coverage: a new keyframe also when the local map covers less of the current view than this
+            fraction of what it covered from the last keyframe's own pose (coverage: pixels within 7 px
+            of a projected map point, :meth:`~mapping.local_map.LocalMap.coverage`). Relative, because a
+            semi-dense street map covers a third of the image at best: an absolute threshold would make
+            every window a keyframe.
         max_keyframes: keyframes kept in the local map.
         radius_m: radius outlier removal of each keyframe cloud.
         grow_px: pixels each keyframe's depth map is grown by after outlier removal (DSI edge maps are
@@ -55,12 +82,17 @@ class OnlineConfig:
             pose hypotheses around its prediction against the current local map
             (:mod:`tracking.relocalize`); no keyframe is made while the track is lost, so mapping
             resumes once it recovers. Online runs never restart from ground truth.
+        map_latency_windows: candidate windows (``dsi_windows.step_us`` each) between a keyframe's
+            time and its entry into the local map; 0 = at once (the tracker waits for every map).
+            No new keyframe starts while one is being made.
+        parallel_mapping: build keyframes in a mapping thread while tracking goes on (needs
+            ``map_latency_windows >= 1``; the same poses as without, in less wall-clock time).
     """
 
     map_source: Literal["derdnet", "argmax"] = "derdnet"
     pixel_filter: Literal["orig", "denser"] = "orig"
     keyframe_baseline_ratio: float = 0.05
-    min_coverage: float = 0.3
+    min_coverage: float = 0.7
     max_keyframes: int = 2
     radius_m: float = 0.3
     grow_px: int = 1
@@ -69,12 +101,22 @@ class OnlineConfig:
     dsi: DsiConfig = field(default_factory=DsiConfig)
     tracker: TrackerConfig | None = None
     relocalize: bool = True
+    map_latency_windows: int = 0
+    parallel_mapping: bool = False
 
     def __post_init__(self) -> None:
         if self.map_source not in ("derdnet", "argmax"):
             raise ConfigError(f"online map_source must be 'derdnet' or 'argmax', got {self.map_source!r}")
         if not self.keyframe_baseline_ratio > 0 or not 0 <= self.min_coverage <= 1:
             raise ConfigError("keyframe_baseline_ratio must be > 0 and min_coverage in [0, 1]")
+        if not isinstance(self.map_latency_windows, int) or self.map_latency_windows < 0:
+            raise ConfigError(
+                f"map_latency_windows must be an integer >= 0, got {self.map_latency_windows!r}"
+            )
+        if self.parallel_mapping and self.map_latency_windows < 1:
+            raise ConfigError(
+                "parallel_mapping needs map_latency_windows >= 1: with 0 the tracker waits for every map"
+            )
 
 
 @dataclass
@@ -86,8 +128,11 @@ class OnlineResult(TrackingCounts):
         keyframe_times_us: reference times of the keyframes (the first one from GT poses).
         errors: ATE/ARE (SE(3) alignment) of the OK poses against GT, None when fewer than 3.
         errors_unaligned: the same without alignment (the run starts at the GT pose).
-        tracking_s, mapping_s: wall-clock seconds in the tracker and in building keyframes.
+        tracking_s, mapping_s: wall-clock seconds in the tracker and in building keyframes (the
+            mapping thread's own time when mapping runs in parallel).
         duration_s: the tracked span [s].
+        wall_s: wall-clock seconds of the whole loop (bootstrap, tracking, mapping, waits).
+        mapping_wait_s: seconds the tracker waited for a late keyframe (parallel mapping).
         relocalizations: recoveries by the tracker's relocaliser.
         gt_restarts: always 0 (online runs never restart from ground truth; the field matches
             ``OfflineTrackingResult``).
@@ -106,6 +151,29 @@ class OnlineResult(TrackingCounts):
     gt_restarts: int = 0
     relocalize_attempts: int = 0
     relocalize_s: float = 0.0
+    wall_s: float = 0.0
+    mapping_wait_s: float = 0.0
+
+    @property
+    def loop_realtime_factor(self) -> float:
+        """Whole-loop wall-clock time / sequence time."""
+        return self.wall_s / self.duration_s if self.duration_s > 0 else float("inf")
+
+
+@dataclass
+class _PendingKeyframe:
+    """A keyframe being made: (DSI, depth, seconds) once ``future`` is done; it enters the map at
+    candidate window ``insert_at``."""
+
+    t_us: int
+    future: Future
+    insert_at: int
+
+
+def _done(job: Callable[[], tuple]) -> Future:
+    future: Future = Future()
+    future.set_result(job())
+    return future
 
 
 def run_online(
@@ -149,7 +217,7 @@ def run_online(
         return keyframe_depth(dsi, config.map_source, config.pixel_filter, sequence.dataset, derdnet)
 
     # Bootstrap: the first window's DSI on GT poses, the tracker at the GT pose there.
-    start = time.perf_counter()
+    loop_start = start = time.perf_counter()
     t_first = int(candidates[0])
     first_dsi = gt_builder.build(t_first).fused
     first = Keyframe(t_first, _depth(first_dsi))
@@ -170,48 +238,82 @@ def run_online(
     results: list[TrackResult] = []
     keyframes = [t_first]
     last_kf_pose, last_kf_depth = knots_T[-1], float(np.nanmedian(first.depth.depth_m))
-    tracking_s = 0.0
+    tracking_s = mapping_wait_s = 0.0
     previous = t_first
-    for t_ref in tqdm(candidates[1:].tolist(), desc="online SLAM", unit="window", disable=not progress):
-        start = time.perf_counter()
-        frames = tracker.feed(sequence.events["left"].read(previous, t_ref))
-        tracking_s += time.perf_counter() - start
-        previous = t_ref
-        results.extend(frames)
-        for r in frames:
-            observer.on_pose(pose_update(r))
-        for r in frames:
-            if r.ok and r.t_us > knots_t[-1]:
-                knots_t.append(r.t_us)
-                knots_T.append(r.T_world_cam)
-        if not frames or not frames[-1].ok:
-            continue  # map only from a healthy track
-        pose = frames[-1].T_world_cam
-        moved = float(np.linalg.norm(pose[:3, 3] - last_kf_pose[:3, 3]))
-        needs_keyframe = moved / max(last_kf_depth, 1e-3) > config.keyframe_baseline_ratio
-        needs_keyframe |= local_map.coverage(pose, camera) < config.min_coverage
-        # The keyframe's window ends at the newest tracked pose, so every event in it has a tracked pose.
-        tracked = Trajectory(np.array(knots_t, np.int64), np.stack(knots_T))
-        t_key = tracked.end_us
-        w_start, _ = sequence.dsi_windows.window_at(t_key)
-        if not needs_keyframe or not tracked.covers(w_start, t_key):
-            continue
-        start = time.perf_counter()
-        builder = WindowDsiBuilder(sequence, config.dsi, trajectory=tracked)
-        dsi = builder.build(t_key).fused
-        depth = _depth(dsi)
-        local_map.add_keyframe(Keyframe(t_key, depth))
+    pending: _PendingKeyframe | None = None
+    map_coverage = local_map.coverage(first.depth.T_world_rv, camera)  # from the last keyframe's pose
+
+    def build_keyframe(tracked: Trajectory, t_key: int) -> tuple[Dsi, SemiDenseDepth, float]:
+        begin = time.perf_counter()
+        dsi = WindowDsiBuilder(sequence, config.dsi, trajectory=tracked).build(t_key).fused
+        return dsi, _depth(dsi), time.perf_counter() - begin
+
+    def insert(job: _PendingKeyframe) -> float:
+        """Add a finished keyframe to the map; returns the seconds waited for it."""
+        nonlocal mapping_s, last_kf_depth, map_coverage
+        begin = time.perf_counter()
+        dsi, depth, seconds = job.future.result()
+        waited = time.perf_counter() - begin
+        mapping_s += seconds
+        local_map.add_keyframe(Keyframe(job.t_us, depth))
         tracker.set_map(local_map.points)
-        mapping_s += time.perf_counter() - start
         observer.on_keyframe(
-            keyframe_view(len(keyframes), t_key, dsi, depth, sequence, config.map_source, "tracked")
+            keyframe_view(len(keyframes), job.t_us, dsi, depth, sequence, config.map_source, "tracked")
         )
-        observer.on_local_map(t_key, local_map.points, local_map.weights)
-        keyframes.append(t_key)
-        last_kf_pose = knots_T[-1]
-        last_kf_depth = (
-            float(np.nanmedian(depth.depth_m)) if np.isfinite(depth.depth_m).any() else last_kf_depth
+        observer.on_local_map(job.t_us, local_map.points, local_map.weights)
+        keyframes.append(job.t_us)
+        map_coverage = local_map.coverage(depth.T_world_rv, camera)
+        if np.isfinite(depth.depth_m).any():
+            last_kf_depth = float(np.nanmedian(depth.depth_m))
+        return waited
+
+    parallel = config.parallel_mapping and numba_runs_in_two_threads()
+    if config.parallel_mapping and not parallel:
+        log.warning(
+            "numba's workqueue threading layer cannot map in parallel: mapping sequentially (same poses)"
         )
+    mapper = ThreadPoolExecutor(1, thread_name_prefix="mapping") if parallel else None
+    try:
+        windows = candidates[1:].tolist()
+        for index, t_ref in enumerate(tqdm(windows, desc="online SLAM", unit="window", disable=not progress)):
+            if pending is not None and index >= pending.insert_at:
+                mapping_wait_s += insert(pending)
+                pending = None
+            start = time.perf_counter()
+            frames = tracker.feed(sequence.events["left"].read(previous, t_ref))
+            tracking_s += time.perf_counter() - start
+            previous = t_ref
+            results.extend(frames)
+            for r in frames:
+                observer.on_pose(pose_update(r))
+            for r in frames:
+                if r.ok and r.t_us > knots_t[-1]:
+                    knots_t.append(r.t_us)
+                    knots_T.append(r.T_world_cam)
+            if pending is not None or not frames or not frames[-1].ok:
+                continue  # one keyframe at a time, and only from a healthy track
+            pose = frames[-1].T_world_cam
+            moved = float(np.linalg.norm(pose[:3, 3] - last_kf_pose[:3, 3]))
+            needs_keyframe = moved / max(last_kf_depth, 1e-3) > config.keyframe_baseline_ratio
+            needs_keyframe |= local_map.coverage(pose, camera) < config.min_coverage * map_coverage
+            # The keyframe's window ends at the newest tracked pose, so every event in it has a tracked pose.
+            tracked = Trajectory(np.array(knots_t, np.int64), np.stack(knots_T))
+            t_key = tracked.end_us
+            w_start, _ = sequence.dsi_windows.window_at(t_key)
+            if not needs_keyframe or not tracked.covers(w_start, t_key):
+                continue
+            job = functools.partial(build_keyframe, tracked, t_key)
+            future = mapper.submit(job) if mapper is not None else _done(job)
+            pending = _PendingKeyframe(t_key, future, index + 1 + config.map_latency_windows)
+            last_kf_pose = knots_T[-1]
+            if config.map_latency_windows == 0:
+                insert(pending)
+                pending = None
+        if pending is not None:  # made before the end: it belongs to the map, though nothing tracks on it
+            mapping_wait_s += insert(pending)
+    finally:
+        if mapper is not None:
+            mapper.shutdown(wait=True, cancel_futures=True)
 
     ok = [r for r in results if r.ok]
     if not results:
@@ -222,5 +324,6 @@ def run_online(
     return OnlineResult(
         results, keyframes, errors, errors_unaligned, tracking_s, mapping_s, (previous - t_first) * 1e-6,
         relocalizations=tracker.relocalizations, relocalize_attempts=tracker.relocalize_attempts,
-        relocalize_s=tracker.relocalize_time_s,
+        relocalize_s=tracker.relocalize_time_s, wall_s=time.perf_counter() - loop_start,
+        mapping_wait_s=mapping_wait_s,
     )  # fmt: skip

@@ -133,7 +133,7 @@ class AlignResult:
     finite: bool
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _sample(points, R, t, fx, fy, cx, cy, image, values, inside):
     h, w = image.shape
     for i in range(points.shape[0]):
@@ -188,7 +188,7 @@ def sample_warped(
 _ROBUST_CODE = {"none": 0, "huber": 1, "tukey": 2}
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _evaluate_range(
     i0, i1, points, M, J, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr, skip_outside, H, g, stats
 ):
@@ -270,7 +270,7 @@ def _evaluate_range(
                     H[p, q2] += jw * J[i, q2]
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _evaluate(
     points, M, J, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr, skip_outside, H, g, stats
 ):

@@ -40,7 +40,7 @@ def level_coordinates(xy: np.ndarray, level: int) -> np.ndarray:
     return ((xy.astype(np.float32) + 0.5) * s - 0.5).astype(np.float32)
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _splat_bilinear(xy: np.ndarray, out: np.ndarray) -> None:
     h, w = out.shape
     for i in range(xy.shape[0]):

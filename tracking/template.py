@@ -62,7 +62,7 @@ class Template:
         return self.jacobians.T @ self.jacobians
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _zbuffer(u: np.ndarray, v: np.ndarray, z: np.ndarray, occ: np.ndarray, zbuf: np.ndarray) -> None:
     for i in range(u.shape[0]):
         if occ[v[i], u[i]] == 0.0 or z[i] < zbuf[v[i], u[i]]:

@@ -66,7 +66,7 @@ def selected_pixels(mask: np.ndarray, radius: int = DEFAULT_RADIUS) -> tuple[np.
 PARALLEL_MIN = 256  # fewer Sub-DSIs are gathered on one thread: a parallel launch costs more than it saves
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _gather_one(
     votes: np.ndarray, row: int, col: int, radius: int, flip: bool, normalise: bool, out: np.ndarray
 ) -> None:
@@ -84,13 +84,13 @@ def _gather_one(
         out /= peak  # the block is still in cache
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, nogil=True, cache=True)
 def _gather_parallel(votes, rows, cols, radius, flip, normalise, out) -> None:
     for n in numba.prange(rows.size):
         _gather_one(votes, rows[n], cols[n], radius, flip, normalise, out[n])
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _gather_serial(votes, rows, cols, radius, flip, normalise, out) -> None:
     for n in range(rows.size):
         _gather_one(votes, rows[n], cols[n], radius, flip, normalise, out[n])

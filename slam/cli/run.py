@@ -133,6 +133,26 @@ def _parser() -> argparse.ArgumentParser:
         default=True,
         help="after a tracking loss, search the pose again against the latest map (no ground truth)",
     )
+    online = OnlineConfig()
+    parser.add_argument(
+        "--keyframe-ratio",
+        type=float,
+        default=online.keyframe_baseline_ratio,
+        help="online: a new keyframe when the distance moved / the last keyframe's median depth exceeds this",
+    )
+    parser.add_argument(
+        "--map-latency",
+        type=int,
+        default=online.map_latency_windows,
+        metavar="WINDOWS",
+        help="online: DSI windows (0.1 s on DSEC) between a keyframe's time and its entry into the map",
+    )
+    parser.add_argument(
+        "--parallel-mapping",
+        action=argparse.BooleanOptionalAction,
+        default=online.parallel_mapping,
+        help="online: build keyframes in a mapping thread while tracking goes on (the same poses)",
+    )
     parser.add_argument("--out", type=Path, help="new run folder (default runs/<sequence>/<time>)")
     rerun = parser.add_mutually_exclusive_group()
     rerun.add_argument(
@@ -176,7 +196,8 @@ def track(
     }
     nets = _map_networks(weights)
     if args.mode == "online":
-        return run_online(seq, OnlineConfig(**options), derdnet=nets, progress=True, observer=observer)
+        config = OnlineConfig(**options, **_online_schedule(args))
+        return run_online(seq, config, derdnet=nets, progress=True, observer=observer)
     if gt_windows is not None:
         options["dsi"] = gt_windows.dsi_config
     return run_offline_tracking(
@@ -187,6 +208,15 @@ def track(
         observer=observer,
         keyframe_mapper=gt_windows,
     )
+
+
+def _online_schedule(args: argparse.Namespace) -> dict:
+    """The keyframe and mapping schedule of online mode (OnlineConfig fields)."""
+    return {
+        "keyframe_baseline_ratio": args.keyframe_ratio,
+        "map_latency_windows": args.map_latency,
+        "parallel_mapping": args.parallel_mapping,
+    }
 
 
 def make_observer(args: argparse.Namespace, default_path: Path, observer_factory=None):
@@ -215,7 +245,13 @@ def tracked_trajectory(tracking: OfflineTrackingResult | OnlineResult) -> Trajec
 def _tracking_summary(tracking: OfflineTrackingResult | OnlineResult | None) -> dict:
     if tracking is None:
         return {}
-    extra = {"keyframes": len(tracking.keyframe_times_us)} if isinstance(tracking, OnlineResult) else {}
+    extra = {}
+    if isinstance(tracking, OnlineResult):
+        extra = {
+            "keyframes": len(tracking.keyframe_times_us),
+            "loop_realtime_factor": tracking.loop_realtime_factor,
+            "mapping_wait_s": tracking.mapping_wait_s,
+        }
     return {
         **extra,
         "frames": len(tracking.results),
@@ -281,6 +317,8 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
         )
     if args.mode == "online" and args.map_source == "gt":
         raise ConfigError("--mode online maps from tracked poses: use --map-source derdnet or argmax")
+    if args.mode == "online":
+        OnlineConfig(**_online_schedule(args))  # bad schedules fail before the run folder exists
     name = Path(args.sequence).name if Path(args.sequence).is_dir() else args.sequence
     args.out = args.out or default_run_dir(Path("runs"), name)
     out = args.out

@@ -151,3 +151,18 @@ def test_reprojection_on_derdnet_keyframes_reuses_their_gt_windows(small_street_
             assert again["depth"]["tracked"][method][f]["n_points"] == pytest.approx(
                 report["depth"]["tracked"][method][f]["n_points"], rel=1e-3
             )
+
+
+def test_online_parallel_mapping_flags(small_street_long_root, tmp_path, capsys):
+    base = ["--sequence", str(small_street_long_root), "--mode", "online", "--map-source", "argmax"]
+    base += ["--threads", "1", "--keyframe-ratio", "0.1"]
+    out = tmp_path / "parallel"
+    assert main([*base, "--parallel-mapping", "--map-latency", "1", "--out", str(out)]) == 0
+    t = json.loads((out / "report.json").read_text())["tracking"]
+    assert t["loop_realtime_factor"] >= t["realtime_factor"] > 0 and t["mapping_wait_s"] >= 0
+    assert "(whole loop," in (out / "report.md").read_text()
+    config = (out / "config.yaml").read_text()
+    assert "parallel-mapping: true" in config and "keyframe-ratio: 0.1" in config
+    assert main([*base, "--parallel-mapping", "--map-latency", "0", "--out", str(tmp_path / "bad")]) == 2
+    assert "map_latency_windows >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
