@@ -15,8 +15,9 @@ All in one run, variants interleaved per repeat (the cores may be shared), media
   multiplies (5.4x the conv's count);
 * ``predict_depth`` on a 640x480x``--planes`` DSI with 500 selected pixels and an ensemble of two
   single-pixel networks, whole call (confidence map, Sub-DSI gather, networks, depth map), fast vs
-  ``fast=False`` vs bfloat16; plus the network share of it (``predict_normalised`` on its 500
-  Sub-DSIs, both precisions).
+  ``fast=False`` vs bfloat16, and with one network (the paper's 1.12 ms for a 500-pixel MVSEC map does
+  not say whether it is the ensemble); plus the network share of it (``predict_normalised`` on its
+  500 Sub-DSIs, both precisions).
 
 The fast and module outputs are compared on the benchmark inputs (max |difference|), and so are
 bfloat16 and float32 (``bf16_*``: random networks and votes here; the figures on real DSIs with the
@@ -127,6 +128,7 @@ def main() -> None:
         "module_single": lambda: single(xm),
         "module_multi": lambda: multi(xm),
         "map_fast": lambda: predict_depth(dsi, mask, ensemble),
+        "map_one_net": lambda: predict_depth(dsi, mask, ensemble[:1]),
         "map_bf16": lambda: predict_depth(dsi, mask, ensemble, precision="bfloat16"),
         "map_module": lambda: predict_depth(dsi, mask, ensemble, fast=False),
         "map_net_fast": lambda: predict_normalised(map_sub, ensemble),
@@ -188,7 +190,8 @@ def main() -> None:
             f"peak, {gf / peak16:.1%} of the bf16 peak)"
         )
     print(
-        f"500-px map: {med['map_fast'] * 1e3:.1f} ms float32, {med['map_bf16'] * 1e3:.1f} ms bfloat16 "
+        f"500-px map: {med['map_fast'] * 1e3:.1f} ms float32 ({med['map_one_net'] * 1e3:.1f} ms with one "
+        f"network), {med['map_bf16'] * 1e3:.1f} ms bfloat16 "
         f"(networks {med['map_net_fast'] * 1e3:.1f} / {med['map_net_bf16'] * 1e3:.1f} ms); bf16 depth "
         f"|diff| max {map_diff_16.max():.3f} m, median {np.median(map_diff_16):.4f} m"
     )
@@ -212,6 +215,7 @@ def main() -> None:
         "fraction_of_matmul_peak_multipixel": round(gflops9 / peak, 3),
         "ms_500px_map": round(med["map_fast"] * 1e3, 1),
         "ms_500px_map_module": round(med["map_module"] * 1e3, 1),
+        "ms_500px_map_one_network": round(med["map_one_net"] * 1e3, 1),
         "ms_500px_map_networks_only": round(med["map_net_fast"] * 1e3, 1),
         # per CPU-second (all threads): less sensitive to other jobs taking the cores than wall time
         "subdsi_per_cpu_s": round(args.batch / med_cpu["fast_single"]),
