@@ -207,15 +207,21 @@ class DsiWindows:
         lead, tail = self._lead_tail_us
         return t_us - lead, t_us + tail
 
-    def reference_times(self, t0_us: int, t1_us: int) -> np.ndarray:
+    def reference_times(self, t0_us: int, t1_us: int, anchor_us: int | None = None) -> np.ndarray:
         """(K,) int64 reference times [µs] of the windows that lie inside ``[t0_us, t1_us]``.
 
-        The first window starts at ``t0_us``; the others follow every ``step_us`` as long as their
-        (half-open) end does not pass ``t1_us``. Empty when not even one window fits.
+        The windows follow every ``step_us`` as long as their (half-open) end does not pass ``t1_us``.
+        The first one starts at ``t0_us``, or, with ``anchor_us``, the grid is the one whose first
+        window starts at ``anchor_us`` (a sequence's own grid: the same reference times whatever
+        range is asked for) and its first window inside the range comes first. Empty when not even
+        one window fits.
         """
         t0_us, t1_us = _as_us(t0_us, "t0_us"), _as_us(t1_us, "t1_us")
         lead, tail = self._lead_tail_us
         first, last = t0_us + lead, t1_us - tail
+        if anchor_us is not None:
+            grid0 = _as_us(anchor_us, "anchor_us") + lead
+            first = grid0 + max(0, -((grid0 - first) // self.step_us)) * self.step_us
         if last < first:
             return np.empty(0, np.int64)
         return np.arange(first, last + 1, self.step_us, dtype=np.int64)
@@ -334,6 +340,12 @@ class Sequence:
         if camera == "left":
             return self.trajectory
         return self.trajectory.right_multiply(self.rig.T_left_cam[camera])
+
+    @property
+    def window_grid_origin_us(self) -> int:
+        """Where the DSI window grid starts [µs]: once every camera's events have begun. It does not
+        depend on the poses, so every pose source's windows share the ground truth's reference times."""
+        return max(int(source.time_range_us[0]) for source in self.events.values())
 
     @property
     def time_range_us(self) -> tuple[int, int]:

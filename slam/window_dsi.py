@@ -96,12 +96,17 @@ class WindowDsiBuilder:
         self.dsi_camera = rig.dsi_camera
 
     def reference_times(self, t0_us: int | None = None, t1_us: int | None = None) -> np.ndarray:
-        """Reference times of the protocol's windows that lie inside the events and the poses."""
+        """Reference times of the protocol's windows that lie inside the events, the poses and
+        ``[t0_us, t1_us]``, on the sequence's one grid (``Sequence.window_grid_origin_us``): a range
+        or a pose source that starts later selects windows of the grid, never shifted ones, so their
+        reference views stay where the ground truth and the other pose sources have theirs."""
         s0, s1 = self.sequence.time_range_us
         s0, s1 = max(s0, self.trajectory.start_us), min(s1, self.trajectory.end_us)
         t0 = s0 if t0_us is None else max(s0, t0_us)
         t1 = s1 if t1_us is None else min(s1, t1_us)
-        return self.sequence.dsi_windows.reference_times(t0, t1)
+        return self.sequence.dsi_windows.reference_times(
+            t0, t1, anchor_us=self.sequence.window_grid_origin_us
+        )
 
     def build(self, t_ref_us: int) -> WindowDsi:
         """The DSIs of the window whose reference view is at ``t_ref_us``."""

@@ -1,16 +1,17 @@
 """DERD-Net weights shipped inside the package (state dicts only, with their metadata sidecars).
 
-They were trained on the toolkit's synthetic training drives (``synthetic_street_train1..3``: DSEC-like
+They were trained on the toolkit's synthetic training drives (``synthetic_street_train1..6``: DSEC-like
 streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 m) with::
 
-    slam-train --config configs/training/synthetic_street.yaml --epochs 30 --lr-schedule cosine \
-        --out runs/derdnet/stereo
+    slam-train --config configs/training/synthetic_street.yaml --epochs 20 --lr-schedule cosine \
+        --sequences synthetic_street_train1 synthetic_street_train2 synthetic_street_train3 \
+        synthetic_street_train4 synthetic_street_train5 synthetic_street_train6 --out runs/derdnet/stereo
     slam-train --config configs/training/synthetic_street.yaml --monocular --out runs/derdnet/monocular
     slam-train --config configs/training/synthetic_street.yaml --multipixel --out runs/derdnet/multipixel
 
-(stereo: 30 epochs with a cosine learning rate instead of the paper's 3 constant ones, which leave the
-synthetic training set underfitted: held-out F_orig MAE 3.16 m after 3 epochs, 2.68 m after 30;
-monocular and multi-pixel: the paper's 3 epochs.)
+(stereo: six street layouts and 20 epochs with a cosine learning rate instead of the preset's three
+and the paper's 3 constant epochs, which leave the synthetic training set underfitted; monocular and
+multi-pixel: the preset as it is. The held-out figures are in the README.)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.

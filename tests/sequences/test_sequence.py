@@ -75,6 +75,19 @@ def test_dsec_windows_end_at_the_reference_view():
     np.testing.assert_array_equal(w.reference_times(5, 200_005), [200_005])
 
 
+def test_an_anchored_grid_keeps_its_reference_times_for_any_range():
+    w = DEFAULT_DSI_WINDOWS["dsec"]
+    # the grid of a sequence starting at 26 µs: reference views at 200_026 + k * 100_000
+    np.testing.assert_array_equal(
+        w.reference_times(1_234_567, 1_700_000, anchor_us=26), [1_500_026, 1_600_026]
+    )
+    np.testing.assert_array_equal(w.reference_times(1_300_026, 1_500_026, anchor_us=26), [1_500_026])
+    np.testing.assert_array_equal(w.reference_times(0, 500_000, anchor_us=26), [200_026, 300_026, 400_026])
+    np.testing.assert_array_equal(w.reference_times(1_350_000, 1_549_999, anchor_us=26), [])
+    # without an anchor the first window starts at the range's start
+    np.testing.assert_array_equal(w.reference_times(1_234_567, 1_700_000), [1_434_567, 1_534_567, 1_634_567])
+
+
 def test_mvsec_windows_are_centred_on_the_reference_view():
     w = DEFAULT_DSI_WINDOWS["mvsec"]
     assert (w.duration_us, w.step_us, w.reference) == (1_000_000, 50_000, "middle")

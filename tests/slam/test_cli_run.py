@@ -5,6 +5,7 @@ import json
 import pytest
 
 from slam.cli.run import main
+from slam.window_dsi import WindowDsiBuilder
 
 
 def test_reprojection_run_writes_the_report(small_street_root, reprojection_inputs, tmp_path, capsys):
@@ -126,16 +127,31 @@ def test_offline_run_records_keyframes_and_poses(small_street_root, tmp_path):
     assert (out / "recording.rrd").stat().st_size > 10_000
 
 
-def test_reprojection_on_derdnet_keyframes_reuses_their_gt_windows(small_street_long_root, tmp_path):
-    """The default pipeline's gt rows come from the keyframe windows; they must equal a run that builds
-    the gt windows afresh (--map-poses with the same tracked poses), and only pooled windows are kept."""
+def test_reprojection_on_derdnet_keyframes_reuses_their_gt_windows(
+    small_street_long_root, tmp_path, monkeypatch
+):
+    """The default pipeline's gt rows come from the keyframe windows (no GT-pose DSI built twice); they
+    must equal a run that builds the gt windows afresh (--map-poses with the same tracked poses), and
+    only pooled windows are kept."""
+    built = {"gt": [], "other": []}
+    plain_build = WindowDsiBuilder.build
+
+    def counting_build(self, t_ref_us):
+        built["other" if self.sequence.pose_source == "tracked" else "gt"].append(int(t_ref_us))
+        return plain_build(self, t_ref_us)
+
+    monkeypatch.setattr(WindowDsiBuilder, "build", counting_build)
     base = ["--sequence", str(small_street_long_root), "--threads", "1", "--max-windows", "2"]
     tracked = tmp_path / "tracked"
     assert main([*base, "--out", str(tracked)]) == 0
     report = json.loads((tracked / "report.json").read_text())
     stems = {s: sorted(p.stem for p in (tracked / "windows" / s).glob("*.npz")) for s in ("gt", "tracked")}
     assert len(stems["gt"]) == 2 and stems["gt"] == stems["tracked"]
-    assert len(list((tracked / "keyframes").glob("*.npz"))) > 2  # more keyframe windows than pooled ones
+    keyframe_times = sorted(int(p.stem.split("_")[1]) for p in (tracked / "keyframes").glob("*.npz"))
+    assert len(keyframe_times) > 2  # more keyframe windows than pooled ones
+    assert built["gt"] == keyframe_times  # every GT-pose DSI was built once, for its keyframe
+    assert {int(s) for s in stems["gt"]} <= set(keyframe_times)
+    assert sorted(built["other"]) == [int(s) for s in stems["tracked"]]
     fresh = tmp_path / "fresh"
     estimate = tracked / "trajectories" / "estimate.tum"
     assert main([*base, "--map-poses", str(estimate), "--out", str(fresh)]) == 0
