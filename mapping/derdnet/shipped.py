@@ -11,7 +11,9 @@ streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 
 
 (stereo: six street layouts and 20 epochs with a cosine learning rate instead of the preset's three
 and the paper's 3 constant epochs, which leave the synthetic training set underfitted; monocular and
-multi-pixel: the preset as it is. The held-out figures are in the README.)
+multi-pixel: the preset as it is. On the held-out synthetic_street, in the default ``slam-run``, the
+stereo weights give an F_orig MAE of 2.69 m against MC-EMVS's 4.00 m; three layouts and 30 epochs
+had given 2.87 m against 4.02 m.)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
