@@ -701,7 +701,7 @@ def run_depth_comparison(
             them to disk), whether or not they are kept.
         evaluator: one made for this sequence, weights, config and setups that has evaluated some
             windows already (their DSIs built with the sequence's poses); those windows are pooled as
-            they are, not built again, and ``on_window`` is not called for them.
+            they are, not built again, and neither kept nor passed to ``on_window``.
 
     Returns:
         the pooled metrics of every (setup, method, filter) and the kept maps.
