@@ -105,3 +105,14 @@ def test_keyframe_windows_serve_the_gt_rows_without_changing_them(street, weight
     assert reused.comparisons["gt"].windows_us == tuple(times[:2])
     assert reused.metrics["gt"] == fresh.metrics["gt"]  # the third keyframe window is not pooled
     assert reused.metrics["copy"] == fresh.metrics["copy"]
+
+
+def test_a_keyframe_window_without_ground_truth_still_gets_its_map(street, weights, monkeypatch):
+    gt_windows = GtPoseWindows(street, weights, config=CONFIG, cameras="stereo", map_filter="denser")
+    monkeypatch.setattr(gt_windows.evaluator, "ground_truth", lambda t_ref_us: None)
+    builder = WindowDsiBuilder(street, gt_windows.dsi_config)
+    window = builder.build(int(builder.reference_times()[0]))
+    depth = gt_windows(window)
+    plain = keyframe_depth(window.fused, "derdnet", "denser", street.dataset, weights.single)
+    np.testing.assert_allclose(depth.depth_m, plain.depth_m, rtol=1e-6, equal_nan=True)
+    assert np.isfinite(depth.depth_m).sum() > 0 and gt_windows.evaluator.windows_us == ()
