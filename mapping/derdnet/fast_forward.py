@@ -59,17 +59,17 @@ Accuracy (float32 vs bfloat16 on 3 windows of ``synthetic_street``, 640x480, D =
 ``F_denser`` pixels, the shipped weights, depth in metres after clipping to 4-50 m):
 
 =================== ========= ======== ======== ========= =================================
-ensemble            outputs   median   p99      max       max relative (|dz| / z)
+ensemble            pixels    median   p99      max       max relative (|dz| / z)
 =================== ========= ======== ======== ========= =================================
-stereo (3 epochs)   39 320    1.7 mm   5.7 cm   18 cm     0.8 %
-stereo (30 epochs)  43 276    1.9 mm   10.5 cm  44 cm
-multi-pixel         353 880   1.6 mm   4.7 cm   19 cm     1.0 %
-monocular           40 742    1.8 mm   6.4 cm   35 cm     2.2 %
+stereo              43 276    1.9 mm   12.8 cm  42 cm     3.0 %
+multi-pixel         140 428   2.3 mm   15.7 cm  66 cm     4.1 %
+monocular           49 337    2.9 mm   9.3 cm   259 cm    29.9 % (one pixel; the next 73 cm)
 =================== ========= ======== ======== ========= =================================
 
-(one member alone: 1.9-2.5 mm, 6.4-7.8 cm, 20-40 cm; "30 epochs" are the shipped stereo weights,
-whose sharper response moves the tail more.) The 3-epoch networks' own error against ground truth
-on those pixels is a median of 0.6-0.7 m (mean 3.8-4.5 m) in both precisions, unchanged to 1 mm.
+(one member alone: 2.5-3.2 mm, 13-27 cm, 73-132 cm.) The longer-trained shipped weights answer more
+sharply than the 3-epoch ones (median 1.6-1.8 mm, p99 4.7-6.4 cm, max 18-35 cm), so rounding moves
+the tail more; on the small 192x144 test street, off the weights' resolution, the medians are
+5.5-15.5 mm. The networks' own error against ground truth on those pixels is a median of 0.2-0.9 m.
 Speed (``benchmarks/bench_derd.py``, Sapphire Rapids with AMX, 2 cores of which another job held
 one): 15.0-15.6k Sub-DSIs/s against 9.3-10.7k in float32 (1.4-1.7x), the 500-pixel two-member map
 79-93 ms against 110-124 ms. The recurrence, float32 in both, is now most of the time, which is

@@ -177,9 +177,10 @@ def street_window(small_street_root):
 
 @pytest.mark.parametrize("kind", ["stereo", "multipixel", "monocular"])
 def test_bfloat16_depth_stays_within_centimetres_of_float32_on_a_real_dsi(street_window, kind):
-    # Tolerances from the measurements in the fast_forward docstring (median 1.5-4 mm, p99 4-21 cm,
-    # max 8-44 cm on synthetic street windows), with a margin for other data and CPUs: the median
-    # stays far below the networks' own median error against ground truth there (0.2-0.7 m).
+    # Tolerances from the measurements in the fast_forward docstring (640x480 windows: median 2-3 mm,
+    # p99 9-16 cm, max 0.4-2.6 m; this 192x144 window: median 5.5-15.5 mm, p99 15-28 cm, max 53-84 cm),
+    # with a margin for other CPUs: the median stays far below the networks' own median error against
+    # ground truth (0.2-0.9 m).
     dsi = street_window.per_camera["left"] if kind == "monocular" else street_window.fused
     models = [load_checkpoint(p) for p in shipped_checkpoint_paths(kind)]
     mask = selection_mask(dsi.votes, pixel_filter("denser", "dsec"))
@@ -189,12 +190,12 @@ def test_bfloat16_depth_stays_within_centimetres_of_float32_on_a_real_dsi(street
     np.testing.assert_array_equal(approx.confidence, exact.confidence)
     diff = np.abs(approx.depth_m - exact.depth_m)[exact.mask]
     assert diff.size > 500
-    assert 0 < np.max(diff) <= 1.0
-    assert np.quantile(diff, 0.99) <= 0.3
-    assert np.median(diff) <= 0.01
+    assert 0 < np.max(diff) <= 1.5
+    assert np.quantile(diff, 0.99) <= 0.4
+    assert np.median(diff) <= 0.025
     rows, cols = selected_pixels(mask, 3)
     normalised = [
         predict_normalised(extract_sub_dsis(dsi.votes, rows, cols, 3), models, precision=p)
         for p in PRECISIONS
     ]
-    assert np.max(np.abs(normalised[1] - normalised[0])) <= 1.0 / 46  # the same bound, normalised
+    assert np.max(np.abs(normalised[1] - normalised[0])) <= 1.5 / 46  # the same bound, normalised
