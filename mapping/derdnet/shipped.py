@@ -15,7 +15,7 @@ streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 
 synthetic training set underfitted, and for the stereo weights six street layouts instead of the
 preset's three. On the held-out synthetic_street, in the default ``slam-run``, the stereo weights give
 an F_orig MAE of 2.69 m against MC-EMVS's 4.00 m; three layouts and 30 epochs had given 2.87 m against
-4.02 m. Over its windows 1.4-2.3 s (``slam-eval depth --time-range 1.2 2.3``): multi-pixel 3.42 m
+4.02 m. Over its 9 windows of 1.4-2.2 s (``slam-eval depth --time-range 1.2 2.3``): multi-pixel 3.42 m
 (3 epochs: 3.91 m), monocular 4.37 m against EMVS's 6.33 m (3 epochs: 4.59 m).)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
