@@ -712,8 +712,6 @@ def run_depth_comparison(
     """
     config = config or ComparisonConfig()
     setups = comparison_setups(sequence, camera_setups)
-    if sequence.depth_gt is None or len(sequence.depth_gt) == 0:
-        raise InputError(f"{sequence.name} has no ground-truth depth; the comparison needs it")
     resolve_device(config.device)
     builder = WindowDsiBuilder(sequence, comparison_dsi_config(config, setups))
     if evaluator is None:

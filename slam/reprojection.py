@@ -74,6 +74,11 @@ class PoseSourceDepth:
         return out
 
 
+def one_ensemble(weights: ComparisonWeights) -> ComparisonWeights:
+    """The ensemble the reprojection rows use: the single-pixel one when given, else the multi-pixel."""
+    return dataclasses.replace(weights, multi=()) if weights.single else weights
+
+
 class GtPoseWindows:
     """The ground-truth-pose rows of the reprojection experiment, made from the offline keyframes' DSIs.
 
@@ -101,7 +106,7 @@ class GtPoseWindows:
         map_filter: str,
         on_window: Callable[[str, WindowMaps], None] | None = None,
     ) -> None:
-        self.weights = dataclasses.replace(weights, multi=()) if weights.single else weights
+        self.weights = one_ensemble(weights)
         self.dsi_config: DsiConfig = comparison_dsi_config(config, (cameras,))
         planes = DepthPlanes(*sequence.depth_range_m, config.num_planes)
         self.evaluator = WindowEvaluator(sequence, self.weights, planes, config, (cameras,))
@@ -174,7 +179,7 @@ def depth_by_pose_source(
         seq = dataclasses.replace(sequence, trajectory=trajectory, pose_source=source)
         result = run_depth_comparison(
             seq,
-            dataclasses.replace(weights, multi=()) if weights.single else weights,
+            one_ensemble(weights),
             config=config,
             time_range_us=(start, end),
             max_windows=max_windows,
