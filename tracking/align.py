@@ -13,9 +13,11 @@ iteration is one gather plus a 6x6 solve. Levenberg-Marquardt on the robust cost
 
     δ = (Σ w JᵀJ + λ diag)^-1 Σ w Jᵀ r,   T_cr <- T_cr · exp(-δ^)   (exact composition)
 
-and a step is accepted only if the robust cost drops. Iterations stop on a small step
-(‖δ_φ‖ < step_tol_rad and ‖δ_ρ‖ < step_tol_rel · median depth), a small relative cost decrease, or
-``max_iterations``.
+and a step is accepted only if the robust cost drops. Iterations stop on a small accepted step
+(‖δ_φ‖ < step_tol_rad and ‖δ_ρ‖ < step_tol_rel · median depth), a small relative cost decrease, a
+small rejected step (``rejected_step_tol_*``), or ``max_iterations``. A stage's whole LM loop is one
+compiled (numba) call: per iteration, the Python around a 0.2-0.5 ms evaluation had cost a third as
+much again.
 """
 
 from __future__ import annotations
@@ -56,6 +58,11 @@ class AlignConfig:
         lambda_init, lambda_max: LM damping (relative to diag(H)); stop when a step fails at lambda_max.
         step_tol_rad, step_tol_rel: convergence on the step (rotation [rad]; translation / median depth).
         cost_tol: convergence on the relative decrease of the robust cost.
+        rejected_step_tol_rad, rejected_step_tol_rel: a rejected step smaller than this (rotation [rad];
+            translation / median depth) ends the stage. Below about 0.05 px of image motion the cost is
+            rough (bilinear kinks, keypoints entering and leaving the view, the gate), so ever more
+            damped steps only probe that roughness: without this rule, two thirds of the evaluations
+            were such rejections (median 9 rejected of 13 per stage on the synthetic street).
         inlier_threshold: |r| below this counts a keypoint as an inlier (diagnostics only).
         skip_outside: skip residuals outside their view, as EVO (default). False counts them with E = 0
             (a sum over a fixed set), which pulls map parts that leave the view inwards: on the 10 s
@@ -71,6 +78,8 @@ class AlignConfig:
     step_tol_rad: float = 1e-5
     step_tol_rel: float = 1e-5
     cost_tol: float = 1e-5
+    rejected_step_tol_rad: float = 1e-4
+    rejected_step_tol_rel: float = 1e-4
     inlier_threshold: float = 0.3
     skip_outside: bool = True
 
@@ -288,6 +297,143 @@ def _evaluate(
             H[p, q2] = H[q2, p]
 
 
+@numba.njit(nogil=True, cache=True)
+def _evaluate_views(
+    points, M, J, images, T_view_cur, T_cr, cam, robust, k, gate, inlier_thr, skip_outside, H, g, stats
+):
+    """:func:`_evaluate` over the views (V, h, w) at ``T_cr`` (views at ``T_view_cur[v] @ T_cr``); H, g
+    and stats are overwritten. Returns (mean robust cost, correlation of M and E)."""
+    H[:] = 0.0
+    g[:] = 0.0
+    stats[:] = 0.0
+    for view in range(images.shape[0]):
+        T = _matmul4(T_view_cur[view], T_cr)
+        _evaluate(
+            points, M, J, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), cam[0], cam[1],
+            cam[2], cam[3], images[view], robust, k, gate, inlier_thr, skip_outside, H, g, stats,
+        )  # fmt: skip
+    n = max(stats[1], 1.0) if skip_outside else max(points.shape[0] * images.shape[0], 1)
+    m_mean, e_mean = stats[5] / n, stats[6] / n
+    cov = stats[3] / n - m_mean * e_mean
+    var = (stats[4] / n - m_mean**2) * (stats[7] / n - e_mean**2)
+    corr = cov / np.sqrt(var) if var > 1e-18 else 0.0
+    return stats[0] / n, corr
+
+
+@numba.njit(nogil=True, cache=True)
+def _matmul4(A, B):
+    out = np.zeros((4, 4))
+    for i in range(4):
+        for j in range(4):
+            acc = 0.0
+            for m in range(4):
+                acc += A[i, m] * B[m, j]
+            out[i, j] = acc
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def _solve(A, b, x):
+    """x = A^-1 b for a small square A by Gaussian elimination with partial pivoting (A, b untouched);
+    False when A is singular or anything is non-finite."""
+    n = b.shape[0]
+    a = A.copy()
+    y = b.copy()
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(a[r, c]) > abs(a[p, c]):
+                p = r
+        if not abs(a[p, c]) > 0.0 or not np.isfinite(a[p, c]):
+            return False
+        if p != c:
+            for j in range(n):
+                a[c, j], a[p, j] = a[p, j], a[c, j]
+            y[c], y[p] = y[p], y[c]
+        for r in range(c + 1, n):
+            f = a[r, c] / a[c, c]
+            for j in range(c, n):
+                a[r, j] -= f * a[c, j]
+            y[r] -= f * y[c]
+    for c in range(n - 1, -1, -1):
+        acc = y[c]
+        for j in range(c + 1, n):
+            acc -= a[c, j] * x[j]
+        x[c] = acc / a[c, c]
+    return np.all(np.isfinite(x))
+
+
+@numba.njit(nogil=True, cache=True)
+def _prior_cost(T, T_prior_inv, Lam, use_prior, d):
+    """½ dᵀ Λ d with d = log(T_prior^-1 T) written to ``d`` (zero without a prior)."""
+    if not use_prior:
+        d[:] = 0.0
+        return 0.0
+    d[:] = log_se3_fast(_matmul4(T_prior_inv, T))
+    return 0.5 * (d @ (Lam @ d))
+
+
+@numba.njit(nogil=True, cache=True)
+def _lm_stage(
+    points, M, J, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside, T_init, max_iterations,
+    lambda_init, lambda_max, step_tol_rad, step_tol_rel, cost_tol, rejected_tol_rad, rejected_tol_rel,
+    median_depth_m, use_prior, T_prior, Lam, H, g, stats,
+):  # fmt: skip
+    """One stage of Levenberg-Marquardt from ``T_init`` (see :func:`align`).
+
+    Returns (T_cr (4, 4), cost, initial cost, correlation, iterations, converged, finite); H, g and
+    stats hold the evaluation at the returned pose.
+    """
+    n_res = points.shape[0] * images.shape[0]
+    T_prior_inv = inverse_fast(T_prior)
+    T = T_init.copy()
+    cost, corr = _evaluate_views(
+        points, M, J, images, T_view_cur, T, cam, robust, k, gate, inlier_thr, skip_outside, H, g, stats
+    )
+    d = np.zeros(6)
+    total = cost * n_res + _prior_cost(T, T_prior_inv, Lam, use_prior, d)
+    initial_cost = cost
+    H_new, g_new, stats_new, d_new = np.empty((6, 6)), np.empty(6), np.empty(8), np.empty(6)
+    A, b, delta = np.empty((6, 6)), np.empty(6), np.empty(6)
+    lam = lambda_init
+    iterations = 0
+    converged = False
+    for _ in range(max_iterations):
+        iterations += 1
+        for i in range(6):
+            for j in range(6):
+                A[i, j] = H[i, j] + (Lam[i, j] if use_prior else 0.0)
+            A[i, i] += lam * (H[i, i] + 1e-12)
+            # linearised prior: T_pred exp(d) exp(-δ) ≈ T_pred exp(d - δ)
+            b[i] = g[i] + ((Lam[i] @ d) if use_prior else 0.0)
+        if not _solve(A, b, delta):
+            return T, cost, initial_cost, corr, iterations, converged, False
+        T_new = _matmul4(T, exp_se3_fast(-delta))
+        cost_new, corr_new = _evaluate_views(
+            points, M, J, images, T_view_cur, T_new, cam, robust, k, gate, inlier_thr, skip_outside,
+            H_new, g_new, stats_new,
+        )  # fmt: skip
+        total_new = cost_new * n_res + _prior_cost(T_new, T_prior_inv, Lam, use_prior, d_new)
+        step_rad = np.sqrt(delta[3] ** 2 + delta[4] ** 2 + delta[5] ** 2)
+        step_rel = np.sqrt(delta[0] ** 2 + delta[1] ** 2 + delta[2] ** 2) / median_depth_m
+        if total_new < total:
+            small_step = step_rad < step_tol_rad and step_rel < step_tol_rel
+            small_decrease = (total - total_new) < cost_tol * total
+            T, cost, corr, total = T_new, cost_new, corr_new, total_new
+            H[:], g[:], stats[:], d[:] = H_new, g_new, stats_new, d_new
+            lam = max(lam / 3.0, 1e-9)
+            if small_step or small_decrease:
+                converged = True
+                break
+        else:
+            lam *= 5.0
+            small_step = step_rad < rejected_tol_rad and step_rel < rejected_tol_rel
+            if small_step or lam > lambda_max:
+                converged = True  # no descent direction left at the cost's resolution: a minimum
+                break
+    return T, cost, initial_cost, corr, iterations, converged, np.all(np.isfinite(T))
+
+
 @dataclass
 class _Eval:
     cost: float
@@ -301,41 +447,37 @@ class _Eval:
 
 
 class _Problem:
-    """Residuals of one stage: a template against one or more views."""
+    """Residuals of one stage: a template against one or more views (their images share one shape)."""
 
     def __init__(self, template: Template, views: list[View], config: AlignConfig):
-        self.t = template
-        self.views = views
         self.c = config
         self.n = template.num_keypoints * len(views)
         self.points = np.ascontiguousarray(template.points, np.float64)
         self.M = np.ascontiguousarray(template.values, np.float64)
-        self.J = np.ascontiguousarray(template.jacobians, np.float64)
-        self.images = [np.ascontiguousarray(v.image, np.float32) for v in views]
+        self.J = np.ascontiguousarray(template.jacobians, np.float64).reshape(-1, 6)
+        self.images = np.ascontiguousarray(np.stack([v.image for v in views]), np.float32)
+        self.T_view_cur = np.ascontiguousarray(np.stack([v.T_view_cur for v in views]), np.float64)
+        cam = views[0].camera
+        self.cam = np.array([cam.fx, cam.fy, cam.cx, cam.cy])
         self.gate = np.inf if config.residual_gate is None else float(config.residual_gate)
         self.robust = _ROBUST_CODE[config.robust]
 
+    def _kernel_args(self) -> tuple:
+        c = self.c
+        return (
+            self.points, self.M, self.J, self.images, self.T_view_cur, self.cam, self.robust, c.robust_scale,
+            self.gate, c.inlier_threshold, c.skip_outside,
+        )  # fmt: skip
+
     def evaluate(self, T_cr: np.ndarray) -> _Eval:
-        H = np.zeros((6, 6))
-        g = np.zeros(6)
-        stats = np.zeros(8)
-        for view, image in zip(self.views, self.images, strict=True):
-            T = view.T_view_cur @ T_cr
-            cam = view.camera
-            _evaluate(
-                self.points, self.M, self.J, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
-                cam.fx, cam.fy, cam.cx, cam.cy, image, self.robust, self.c.robust_scale, self.gate,
-                self.c.inlier_threshold, self.c.skip_outside, H, g, stats,
-            )  # fmt: skip
-        n = max(stats[1], 1.0) if self.c.skip_outside else max(self.n, 1)
-        m_mean, e_mean = stats[5] / n, stats[6] / n
-        cov = stats[3] / n - m_mean * e_mean
-        var = (stats[4] / n - m_mean**2) * (stats[7] / n - e_mean**2)
-        corr = cov / np.sqrt(var) if var > 1e-18 else 0.0
-        return _Eval(stats[0] / n, H, g, int(stats[1]), int(stats[2]), stats[3], stats[4], float(corr))
+        points, M, J, images, T_view_cur, cam, *rest = self._kernel_args()
+        H, g, stats = np.zeros((6, 6)), np.zeros(6), np.zeros(8)
+        T = np.ascontiguousarray(T_cr, np.float64)
+        cost, corr = _evaluate_views(points, M, J, images, T_view_cur, T, cam, *rest, H, g, stats)
+        return _Eval(cost, H, g, int(stats[1]), int(stats[2]), stats[3], stats[4], float(corr))
 
     def empty_cost(self) -> float:
-        r = -np.tile(self.M, len(self.views))
+        r = -np.tile(self.M, len(self.images))
         gate = None if self.c.residual_gate is None else self.c.residual_gate
         return float(np.mean(robust_loss(r, self.c.robust, self.c.robust_scale, gate))) if len(r) else 0.0
 
@@ -349,45 +491,47 @@ def stage_cost(
     return ev.cost, ev.inside
 
 
-def _prior_deviation(T: np.ndarray, prior: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
-    if prior is None:
-        return np.zeros(6)
-    return log_se3_fast(inverse_fast(prior[0]) @ T)
-
-
-def _prior_cost(d: np.ndarray, prior: tuple[np.ndarray, np.ndarray] | None) -> float:
-    return 0.0 if prior is None else 0.5 * float(d @ prior[1] @ d)
-
-
+@numba.njit(nogil=True, cache=True)
 def inverse_fast(T: np.ndarray) -> np.ndarray:
     """Rigid inverse of one (4, 4) pose, unchecked."""
     out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -(T[:3, :3].T @ T[:3, 3])
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = T[j, i]
+        out[i, 3] = -(T[0, i] * T[0, 3] + T[1, i] * T[1, 3] + T[2, i] * T[2, 3])
     return out
 
 
+@numba.njit(nogil=True, cache=True)
+def _hat(phi: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+
+
+@numba.njit(nogil=True, cache=True)
 def log_se3_fast(T: np.ndarray) -> np.ndarray:
     """log of one (4, 4) pose away from rotations of π (the unchecked path of geometry.log_se3)."""
-    R = T[:3, :3]
-    c = min(1.0, max(-1.0, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
+    c = min(1.0, max(-1.0, 0.5 * (T[0, 0] + T[1, 1] + T[2, 2] - 1.0)))
     th = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    phi = 0.5 * w * (th / math.sin(th) if th > 1e-6 else 1.0 + th * th / 6.0)
-    W = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    f = th / math.sin(th) if th > 1e-6 else 1.0 + th * th / 6.0
+    phi = 0.5 * f * np.array([T[2, 1] - T[1, 2], T[0, 2] - T[2, 0], T[1, 0] - T[0, 1]])
+    W = _hat(phi)
     if th > 1e-6:
         k = (1.0 - th * math.sin(th) / (2.0 * (1.0 - math.cos(th)))) / (th * th)
     else:
         k = 1.0 / 12.0
     V_inv = np.eye(3) - 0.5 * W + k * (W @ W)
-    return np.concatenate([V_inv @ T[:3, 3], phi])
+    out = np.empty(6)
+    out[:3] = V_inv @ np.ascontiguousarray(T[:3, 3])
+    out[3:] = phi
+    return out
 
 
+@numba.njit(nogil=True, cache=True)
 def exp_se3_fast(xi: np.ndarray) -> np.ndarray:
     """exp of one twist (6,) = (rho, phi) as a (4, 4) pose; the unchecked scalar path of geometry.exp_se3."""
-    rho, phi = xi[:3], xi[3:]
-    th2 = float(phi @ phi)
-    W = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    phi = np.ascontiguousarray(xi[3:])
+    th2 = phi[0] ** 2 + phi[1] ** 2 + phi[2] ** 2
+    W = _hat(phi)
     W2 = W @ W
     if th2 < 1e-12:
         a, b, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
@@ -396,7 +540,7 @@ def exp_se3_fast(xi: np.ndarray) -> np.ndarray:
         a, b, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2, (th - math.sin(th)) / (th2 * th)
     T = np.eye(4)
     T[:3, :3] += a * W + b * W2
-    T[:3, 3] = (np.eye(3) + b * W + c * W2) @ rho
+    T[:3, 3] = (np.eye(3) + b * W + c * W2) @ np.ascontiguousarray(xi[:3])
     return T
 
 
@@ -419,64 +563,33 @@ def align(
             ``d = log(T_cr_pred^-1 T_cr)`` to the summed robust cost (a motion prior; Λ in cost units).
     """
     T = np.array(T_cr_init, dtype=np.float64)
+    use_prior = prior is not None
+    T_prior = np.ascontiguousarray(prior[0], np.float64) if use_prior else np.eye(4)
+    Lam = np.ascontiguousarray(prior[1], np.float64) if use_prior else np.zeros((6, 6))
     iterations = 0
-    converged = False
-    finite = True
+    H, g, stats = np.zeros((6, 6)), np.zeros(6), np.zeros(8)
     for template, views, stage in zip(templates, views_per_stage, config.stages, strict=True):
         problem = _Problem(template, views, config)
-        cur = problem.evaluate(T)
-        d = _prior_deviation(T, prior)
-        total = cur.cost * problem.n + _prior_cost(d, prior)
-        initial_cost = cur.cost
-        lam = config.lambda_init
-        converged = False
-        for _ in range(stage.max_iterations):
-            iterations += 1
-            A = cur.H + lam * np.diag(np.diag(cur.H) + 1e-12)
-            b = cur.g
-            if prior is not None:  # linearised prior: T_pred exp(d) exp(-δ) ≈ T_pred exp(d - δ)
-                A = A + prior[1]
-                b = b + prior[1] @ d
-            try:
-                delta = np.linalg.solve(A, b)
-            except np.linalg.LinAlgError:
-                finite = False
-                break
-            if not np.all(np.isfinite(delta)):
-                finite = False
-                break
-            T_new = T @ exp_se3_fast(-delta)
-            new = problem.evaluate(T_new)
-            d_new = _prior_deviation(T_new, prior)
-            total_new = new.cost * problem.n + _prior_cost(d_new, prior)
-            if total_new < total:
-                small_step = (
-                    np.linalg.norm(delta[3:]) < config.step_tol_rad
-                    and np.linalg.norm(delta[:3]) < config.step_tol_rel * median_depth_m
-                )
-                small_decrease = (total - total_new) < config.cost_tol * total
-                T, cur, d, total = T_new, new, d_new, total_new
-                lam = max(lam / 3.0, 1e-9)
-                if small_step or small_decrease:
-                    converged = True
-                    break
-            else:
-                lam *= 5.0
-                if lam > config.lambda_max:
-                    converged = True  # no descent direction left: a (local) minimum
-                    break
+        T, cost, initial_cost, corr, its, converged, finite = _lm_stage(
+            *problem._kernel_args(), T, stage.max_iterations, config.lambda_init, config.lambda_max,
+            config.step_tol_rad, config.step_tol_rel, config.cost_tol, config.rejected_step_tol_rad,
+            config.rejected_step_tol_rel, float(median_depth_m), use_prior, T_prior, Lam, H, g, stats,
+        )  # fmt: skip
+        iterations += its
+        if not finite:
+            break
     return AlignResult(
         T_cr=T,
-        cost=cur.cost,
+        cost=cost,
         initial_cost=initial_cost,
         empty_cost=problem.empty_cost(),
         iterations=iterations,
         num_residuals=problem.n,
-        inliers=cur.inliers,
-        visible=cur.inside / max(problem.n, 1),
-        overlap=cur.me / max(cur.mm, 1e-12),
-        correlation=cur.correlation,
-        hessian=cur.H,
-        converged=converged,
-        finite=finite and bool(np.all(np.isfinite(T))),
+        inliers=int(stats[2]),
+        visible=stats[1] / max(problem.n, 1),
+        overlap=stats[3] / max(stats[4], 1e-12),
+        correlation=float(corr),
+        hessian=H.copy(),
+        converged=bool(converged),
+        finite=bool(finite) and bool(np.all(np.isfinite(T))),
     )

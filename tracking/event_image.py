@@ -21,12 +21,19 @@ from events.event_array import EventArray
 from geometry.camera import UndistortionTable
 
 
+@numba.njit(nogil=True, cache=True)
+def _lookup(table: np.ndarray, x: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
+    for i in range(x.shape[0]):
+        out[i, 0] = table[y[i], x[i], 0]
+        out[i, 1] = table[y[i], x[i], 1]
+
+
 def undistort_events(events: EventArray, table: UndistortionTable) -> np.ndarray:
     """Undistorted pixel positions (N, 2) float32 (u, v) of the events, via the lookup table."""
-    if not len(events):
-        return np.empty((0, 2), np.float32)
-    u, v = table.lookup(events.x, events.y)
-    return np.stack([u, v], axis=1).astype(np.float32, copy=False)
+    out = np.empty((len(events), 2), np.float32)
+    if len(events):
+        _lookup(np.ascontiguousarray(table.undistorted_xy, np.float32), events.x, events.y, out)
+    return out
 
 
 def level_coordinates(xy: np.ndarray, level: int) -> np.ndarray:
@@ -103,7 +110,11 @@ def event_image(
         clamp: per-pixel saturation of the votes (EVO: 1).
         level: pyramid level; the image is (ceil(H / 2^l), ceil(W / 2^l)).
     """
+    return blur_normalised(event_votes(xy, shape_hw, clamp, level), sigma_px / (1 << level))
+
+
+def event_votes(xy: np.ndarray, shape_hw: tuple[int, int], clamp: float = 1.0, level: int = 0) -> np.ndarray:
+    """The clamped votes (h, w) float32 of :func:`event_image` before the blur (shared by its σ)."""
     s = 1 << level
     h, w = -(-shape_hw[0] // s), -(-shape_hw[1] // s)
-    votes = splat_bilinear(level_coordinates(xy, level), (h, w), clamp)
-    return blur_normalised(votes, sigma_px / s)
+    return splat_bilinear(level_coordinates(xy, level), (h, w), clamp)

@@ -5,9 +5,12 @@ For a reference pose ``T_world_ref`` and a pinhole ``camera``:
 * every map point in front of the camera (z > z_min) is projected; the occupancy ``O`` gets its
   bilinear votes clamped at 1 (exactly like the event image; EVO: 1 at the rounded pixel), and a
   z-buffer at the rounded pixel keeps the nearest depth;
-* ``M = norm(G_σ * O)`` (``tracking.event_image.blur_normalised``); each template pixel takes the
-  depth of its nearest occupied pixel (EVO uses the blurred mean ``G_σ * (O Z) / G_σ * O``, which
-  mixes foreground and background depths around occlusion edges and biases the pose under parallax);
+* ``M = norm(G_σ * O)`` (``tracking.event_image.blur_normalised``); each keypoint takes the depth of
+  its nearest z-buffer pixel in Euclidean distance (EVO uses the blurred mean ``G_σ * (O Z) / G_σ * O``,
+  which mixes foreground and background depths around occlusion edges and biases the pose under
+  parallax). Only keypoints are looked up, by a ring search: a keypoint lies within the blur radius of
+  an occupied pixel, so the search is short, where a distance transform of the whole canvas cost
+  more than the rest of a render;
 * keypoints are pixels with ``M >= min_template``, a non-zero gradient and at least 2σ + 1 px from the
   canvas border (where the zero-padded blur fakes edges); each gets its 3D point
   ``P_q = D(q) K^-1 [x, y, 1]`` and its inverse-compositional Jacobian (1 x 6, ``xi = (rho, phi)``)
@@ -24,7 +27,6 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 
 from geometry.camera import PinholeCamera
 from geometry.se3 import inverse, transform_points
@@ -38,7 +40,6 @@ class Template:
     Attributes:
         sigma_px: blur σ [px of the reference camera].
         M: (H, W) float32 template in [0, 1].
-        depth: (H, W) float32 depth of the nearest map pixel [m], NaN where the template is empty.
         points: (K, 3) float64 keypoint 3D points in the reference frame [m].
         values: (K,) float64 template values M(q).
         jacobians: (K, 6) float64 ∂M(π(exp(xi) P_q))/∂xi at 0 [1/m for rho, 1/rad for phi].
@@ -47,7 +48,6 @@ class Template:
 
     sigma_px: float
     M: np.ndarray
-    depth: np.ndarray
     points: np.ndarray
     values: np.ndarray
     jacobians: np.ndarray
@@ -107,12 +107,68 @@ def render_occupancy(
     return occ, zbuf, int(np.count_nonzero(inside))
 
 
-def nearest_depth(zbuffer: np.ndarray) -> np.ndarray:
-    """(H, W) float32: every pixel gets the depth of its nearest z-buffer pixel (> 0), NaN if none."""
-    if not (zbuffer > 0).any():
-        return np.full(zbuffer.shape, np.nan, np.float32)
-    _, (iy, ix) = distance_transform_edt(zbuffer <= 0, return_indices=True)
-    return zbuffer[iy, ix].astype(np.float32)
+@numba.njit(nogil=True, cache=True)
+def _nearest_depths(zbuffer, u, v, max_radius, out):
+    h, w = zbuffer.shape
+    for i in range(u.shape[0]):
+        best_d2 = np.inf
+        best = np.nan
+        for r in range(max_radius + 1):
+            if best_d2 <= r * r:  # every pixel of ring r and beyond is at least r away
+                break
+            for dy in range(-r, r + 1):
+                y = v[i] + dy
+                if y < 0 or y >= h:
+                    continue
+                # on the ring: all of the top and bottom rows, only the two ends of the others
+                step = 1 if (dy == -r or dy == r) else max(2 * r, 1)
+                for dx in range(-r, r + 1, step):
+                    x = u[i] + dx
+                    if x < 0 or x >= w or zbuffer[y, x] <= 0.0:
+                        continue
+                    d2 = dx * dx + dy * dy
+                    if d2 < best_d2:
+                        best_d2 = d2
+                        best = zbuffer[y, x]
+        out[i] = best
+
+
+def nearest_depth(zbuffer: np.ndarray, u: np.ndarray, v: np.ndarray, max_radius_px: int) -> np.ndarray:
+    """(K,) float64 depth of the z-buffer pixel (> 0) nearest to each pixel (u, v) (K,) int [px], NaN
+    where none lies within ``max_radius_px`` (Chebyshev); of equally near ones the first in raster order.
+    """
+    out = np.empty(len(u))
+    if len(u):
+        _nearest_depths(
+            np.ascontiguousarray(zbuffer, np.float32),
+            np.ascontiguousarray(u, np.int64),
+            np.ascontiguousarray(v, np.int64),
+            int(max_radius_px),
+            out,
+        )
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def _candidates(M, min_template, border, u, v, grad):
+    """Pixels at least ``border`` px inside with M >= min_template and a non-zero central-difference
+    gradient, in raster order, written to u, v, grad (K, 2); returns K."""
+    h, w = M.shape
+    k = 0
+    for y in range(border, h - border):
+        for x in range(border, w - border):
+            if not M[y, x] >= min_template or M[y, x] <= 0.0:
+                continue
+            gx = 0.5 * (np.float64(M[y, x + 1]) - np.float64(M[y, x - 1]))
+            gy = 0.5 * (np.float64(M[y + 1, x]) - np.float64(M[y - 1, x]))
+            if gx == 0.0 and gy == 0.0:
+                continue
+            u[k] = x
+            v[k] = y
+            grad[k, 0] = gx
+            grad[k, 1] = gy
+            k += 1
+    return k
 
 
 def keypoint_jacobians(points: np.ndarray, grad: np.ndarray, camera: PinholeCamera) -> np.ndarray:
@@ -144,7 +200,6 @@ def build_template(
     z_min_m: float = 0.1,
     seed: int = 0,
     occupancy: tuple[np.ndarray, np.ndarray] | None = None,
-    depth: np.ndarray | None = None,
 ) -> Template:
     """Render the template of map points ``points_ref`` (N, 3) [m, reference frame] at blur ``sigma_px``.
 
@@ -153,27 +208,29 @@ def build_template(
         min_template: keypoints need ``M >= min_template`` (EVO: 0.01).
         max_keypoints: keep at most this many keypoints (a fixed-seed random subset); None keeps all.
         occupancy: a precomputed ``(occupancy, depth)`` from :func:`render_occupancy` (reused across σ).
-        depth: a precomputed :func:`nearest_depth` of that z-buffer (reused across σ).
     """
     occ, zbuf = occupancy if occupancy is not None else render_occupancy(points_ref, camera, z_min_m)[:2]
     M = blur_normalised(occ, sigma_px)
-    filled = M > 0
-    depth = nearest_depth(zbuf) if depth is None else depth
-    gy, gx = np.gradient(M.astype(np.float64))
-    sel = (M >= min_template) & filled & ((gx != 0) | (gy != 0))
     # The blur pads with zeros: map edges cut by the canvas border would look like edges there.
-    b = int(np.ceil(2.0 * sigma_px)) + 1
-    sel[:b] = sel[-b:] = False
-    sel[:, :b] = sel[:, -b:] = False
-    v, u = np.nonzero(sel)
-    if max_keypoints is not None and len(u) > max_keypoints:
-        pick = np.sort(np.random.default_rng(seed).choice(len(u), max_keypoints, replace=False))
-        v, u = v[pick], u[pick]
+    border = int(np.ceil(2.0 * sigma_px)) + 1
+    h, w = M.shape
+    n_max = max(h - 2 * border, 0) * max(w - 2 * border, 0)
+    u, v, grad = np.empty(n_max, np.int64), np.empty(n_max, np.int64), np.empty((n_max, 2))
+    k = _candidates(M, np.float32(min_template), border, u, v, grad)
+    u, v, grad = u[:k], v[:k], grad[:k]
+    if max_keypoints is not None and k > max_keypoints:
+        pick = np.sort(np.random.default_rng(seed).choice(k, max_keypoints, replace=False))
+        u, v, grad = u[pick], v[pick], grad[pick]
+    # M > 0 needs an occupied pixel within the blur radius, and an occupied (bilinear) pixel lies
+    # within 1 px of a z-buffer pixel; the nearest one is then within √2 of that radius.
+    radius = int(np.ceil(np.sqrt(2.0) * (np.ceil(3.0 * sigma_px) + 1))) + 1
+    depth = nearest_depth(zbuf, u, v, radius)
+    found = np.isfinite(depth)
+    u, v, grad, depth = u[found], v[found], grad[found], depth[found]
     pixels = np.stack([u, v], axis=1).astype(np.float64)
-    points = camera.backproject(pixels, depth[v, u].astype(np.float64))
-    grad = np.stack([gx[v, u], gy[v, u]], axis=1)
+    points = camera.backproject(pixels, depth)
     J = keypoint_jacobians(points, grad, camera)
-    return Template(float(sigma_px), M, depth, points, M[v, u].astype(np.float64), J, pixels)
+    return Template(float(sigma_px), M, points, M[v, u].astype(np.float64), J, pixels)
 
 
 def points_in_reference(points_world: np.ndarray, T_world_ref: np.ndarray) -> np.ndarray:

@@ -40,9 +40,9 @@ from geometry.camera import PinholeCamera, UndistortionTable
 from geometry.se3 import check_rigid, inverse, log_se3
 from geometry.so3 import project_to_so3
 from tracking.align import AlignConfig, AlignResult, Stage, View, align, exp_se3_fast, stage_cost
-from tracking.event_image import event_image, undistort_events
+from tracking.event_image import blur_normalised, event_votes, undistort_events
 from tracking.relocalize import RelocalizerConfig, distinct_best, pose_distance, pose_hypotheses, rival
-from tracking.template import Template, build_template, nearest_depth, points_in_reference, render_occupancy
+from tracking.template import Template, build_template, points_in_reference, render_occupancy
 
 
 class TrackStatus(enum.Enum):
@@ -92,7 +92,9 @@ class TrackerConfig:
             (0: off; no measurable gain on the synthetic street, and each pass costs a render).
         relocalize: search for the pose again after ``relocalize_after`` consecutive LOST frames
             (reasons other than too_few_events), see :mod:`tracking.relocalize`; off by default.
-        relocalize_after: consecutive LOST frames, the current one included, before the first attempt.
+        relocalize_after: consecutive LOST frames, the current one included, before the first attempt;
+            from then on, relocaliser or not, a pose is only OK when its correlation and overlap also
+            reach ``relocalizer.quality_fraction`` of the recent good frames' (else LOST, weak_recovery).
         relocalizer: the hypothesis search.
     """
 
@@ -155,8 +157,8 @@ class TrackResult:
         t_us: stamp (the frame's median event time) [µs].
         T_world_cam: (4, 4) pose of the tracked camera (always finite; the prediction when LOST).
         status: OK or LOST; ``reason`` a code ("" when OK: no_map_points, too_few_events, degenerate,
-            low_inliers, low_correlation, low_overlap, no_alignment, diverged, not_initialized,
-            numerical) and ``message``.
+            low_inliers, low_correlation, low_overlap, no_alignment, diverged, weak_recovery,
+            not_initialized, numerical) and ``message``.
         cost, initial_cost, empty_cost: mean robust costs (see tracking.align.AlignResult).
         iterations: LM iterations of all stages.
         num_events, num_keypoints, inliers: counts; ``inlier_ratio`` = inliers / residuals.
@@ -476,6 +478,18 @@ class EdgeTracker:
         ref.events_since += n_ev
         diag = _diagnostics(res, ref, refreshed)
         problem = self._health(res, T_cr_pred, ref)
+        if problem is None and self._lost_streak >= cfg.relocalize_after:
+            # Coasting on the prediction for this long, a plain alignment can settle on a wrong pose
+            # that passes the per-frame checks (4.7 m off at correlation 0.21 after a whip pan): back
+            # from a loss, it has to be about as convincing as the frames before it.
+            min_corr, min_overlap = self._recovery_bar(floors=False)
+            if res.correlation < min_corr or res.overlap < min_overlap:
+                problem = (
+                    "weak_recovery",
+                    f"after {self._lost_streak} lost frames the alignment is weaker than a recovery needs: "
+                    f"correlation {res.correlation:.2f} (needs {min_corr:.2f}), overlap {res.overlap:.2f} "
+                    f"(needs {min_overlap:.2f})",
+                )
         if problem is not None:
             self._reference = None  # re-render at the prediction next time
             return lost(*problem, **diag), xy
@@ -524,7 +538,10 @@ class EdgeTracker:
         )
         T_good = self._history[-1][1]
         centres = [("prediction", T_pred, rc.max_hypotheses)]
-        screen = replace(cfg.align, stages=rc.screen_stages)
+        # Hypotheses are ranked by their costs: they converge fully (no early stop on a small rejected
+        # step, which left enough cost noise to pick the wrong one after a whip pan).
+        fine = replace(cfg.align, rejected_step_tol_rad=0.0, rejected_step_tol_rel=0.0)
+        screen = replace(fine, stages=rc.screen_stages)
         views = None
         refs: list[Reference] = []
         # screened starts: (pose T_world_cam, cost, reference index, alignment, T_cr of the centre)
@@ -565,9 +582,7 @@ class EdgeTracker:
         for i in picks:
             _, _, k, coarse, T_cr_centre = screened[i]
             ref = refs[k]
-            res = align(
-                ref.templates[n_screen:], views[n_screen:], coarse.T_cr, cfg.align, ref.median_depth_m
-            )
+            res = align(ref.templates[n_screen:], views[n_screen:], coarse.T_cr, fine, ref.median_depth_m)
             problem = self._health(res, T_cr_centre, ref, (rc.max_offset_rel, rc.max_offset_deg))
             if problem is None:
                 healthy.append((res, ref))
@@ -596,11 +611,7 @@ class EdgeTracker:
             return failed(
                 f"ambiguous: distinct poses with costs {best.cost:.4f} and {healthy[other][0].cost:.4f}"
             )
-        min_corr, min_overlap = rc.min_correlation, rc.min_overlap
-        if self._quality:
-            recent = np.median(np.array(self._quality), axis=0)
-            min_corr = max(min_corr, rc.quality_fraction * recent[0])
-            min_overlap = max(min_overlap, rc.quality_fraction * recent[1])
+        min_corr, min_overlap = self._recovery_bar()
         if best.correlation < min_corr or best.overlap < min_overlap:
             return failed(
                 f"best candidate too weak for a recovery: correlation {best.correlation:.2f} (needs "
@@ -629,6 +640,18 @@ class EdgeTracker:
             num_events=lost.num_events, time_s=time.perf_counter() - start, T_world_pred=T_pred.copy(),
             relocalized=True, relocalize_attempted=True, **_diagnostics(best, ref, True),
         )  # fmt: skip
+
+    def _recovery_bar(self, floors: bool = True) -> tuple[float, float]:
+        """(correlation, overlap) a pose found after a loss must reach: ``quality_fraction`` of the recent
+        good frames' median and, with ``floors`` (the relocaliser, which keeps the best of many
+        hypotheses), its absolute ``min_correlation`` / ``min_overlap``."""
+        rc = self.config.relocalizer
+        min_corr, min_overlap = (rc.min_correlation, rc.min_overlap) if floors else (0.0, 0.0)
+        if self._quality:
+            recent = np.median(np.array(self._quality), axis=0)
+            min_corr = max(min_corr, rc.quality_fraction * recent[0])
+            min_overlap = max(min_overlap, rc.quality_fraction * recent[1])
+        return min_corr, min_overlap
 
     # --- internals ---------------------------------------------------------------------------------
     def _predict(self, t_us: int) -> np.ndarray:
@@ -698,11 +721,10 @@ class EdgeTracker:
             )
         p_ref = points_in_reference(self._points_world, T_world_ref)
         occ, zbuf, _ = render_occupancy(p_ref, camera)
-        depth = nearest_depth(zbuf)
         templates = [
             build_template(  # σ is given in tracking-camera pixels: the same blur in ray space
                 p_ref, camera, st.sigma_px * cfg.reference_scale, min_template=cfg.min_template,
-                max_keypoints=k, occupancy=(occ, zbuf), depth=depth,
+                max_keypoints=k, occupancy=(occ, zbuf),
             )
             for st, k in zip(stages, max_keypoints, strict=True)
         ]  # fmt: skip
@@ -727,13 +749,20 @@ class EdgeTracker:
         return xy, xy_r
 
     def _views(self, xy: np.ndarray, xy_r: np.ndarray | None, stages: tuple[Stage, ...]) -> list[list[View]]:
+        shape = self.camera.shape_hw
+        votes: dict[tuple[int, int], np.ndarray] = {}  # (camera, level) -> votes, shared by the σ of a level
+
+        def image(cam: int, points: np.ndarray, st: Stage) -> np.ndarray:
+            if (cam, st.level) not in votes:
+                votes[cam, st.level] = event_votes(points, shape, level=st.level)
+            return blur_normalised(votes[cam, st.level], st.sigma_px / (1 << st.level))
+
         out = []
         for st in stages:
             cam_l = level_camera(self.camera, st.level)
-            views = [View(event_image(xy, self.camera.shape_hw, st.sigma_px, level=st.level), cam_l)]
+            views = [View(image(0, xy, st), cam_l)]
             if xy_r is not None:
-                E_r = event_image(xy_r, self.camera.shape_hw, st.sigma_px, level=st.level)
-                views.append(View(E_r, cam_l, self.right[1]))
+                views.append(View(image(1, xy_r, st), cam_l, self.right[1]))
             out.append(views)
         return out
 

@@ -6,7 +6,7 @@ from tracking_testlib import CAMERA
 
 from geometry.se3 import exp_se3, inverse, log_se3
 from tracking.align import AlignConfig, Stage, View, _Problem, align, exp_se3_fast
-from tracking.event_image import blur_normalised
+from tracking.event_image import blur_normalised, splat_bilinear
 from tracking.robust import robust_loss, robust_weights
 from tracking.template import build_template, points_in_reference, render_occupancy
 
@@ -100,3 +100,52 @@ def test_fast_log_and_inverse_match_geometry():
         T = exp_se3(xi)
         np.testing.assert_allclose(log_se3_fast(T), log_se3(T), atol=1e-9)
         np.testing.assert_allclose(inverse_fast(T), inverse(T), atol=1e-12)
+
+
+def test_the_compiled_solver_matches_numpy_and_refuses_singular_systems():
+    from tracking.align import _solve
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        A, b, x = rng.normal(size=(6, 6)), rng.normal(size=6), np.empty(6)
+        assert _solve(A, b, x)
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-9, atol=1e-12)
+    A[:, 2] = 0.0
+    assert not _solve(A, b, x)
+    A = np.eye(6)
+    A[0, 0] = np.nan
+    assert not _solve(A, b, x)
+
+
+def test_a_strong_motion_prior_holds_the_pose_and_a_weak_one_leaves_it_to_the_events(scene):
+    T_true = exp_se3(np.array([0.03, 0.0, 0.02, 0.0, 0.004, 0.0]))
+    views = rendered_views(points_in_reference(scene, inverse(T_true)))
+    T_prior = exp_se3(np.array([0.0, 0.02, 0.0, 0.003, 0.0, 0.0]))
+    cfg = AlignConfig(stages=STAGES)
+    held = align(templates(scene), views, np.eye(4), cfg, 6.0, prior=(T_prior, 1e12 * np.eye(6)))
+    assert max(errors(held.T_cr, T_prior)) < 1e-4  # m, °
+    free = align(templates(scene), views, np.eye(4), cfg, 6.0, prior=(T_prior, 1e-9 * np.eye(6)))
+    dt, dr = errors(free.T_cr, T_true)
+    assert dt < 0.01 and dr < 0.1, (dt, dr)
+
+
+def test_a_small_rejected_step_ends_a_stage_without_moving_the_minimum(scene):
+    """On the rough cost of a real event image (half the edge points, jittered 0.3 px, noise events), the
+    early stop saves evaluations (26 -> 15) and lands where full convergence does."""
+    rng = np.random.default_rng(4)
+    T_true = exp_se3(np.array([0.02, -0.01, 0.02, 0.001, 0.002, -0.001]))
+    uv = CAMERA.project(points_in_reference(scene, inverse(T_true)))
+    n = len(uv) // 2
+    uv = uv[rng.choice(len(uv), n)] + rng.normal(scale=0.3, size=(n, 2))
+    h, w = CAMERA.shape_hw
+    noise = np.c_[rng.uniform(0, w, 300), rng.uniform(0, h, 300)]
+    votes = splat_bilinear(np.r_[uv, noise].astype(np.float32), (h, w))
+    views = [[View(blur_normalised(votes, st.sigma_px), CAMERA)] for st in STAGES]
+    off = AlignConfig(stages=STAGES, rejected_step_tol_rad=0.0, rejected_step_tol_rel=0.0)
+    full = align(templates(scene), views, np.eye(4), off, 6.0)
+    early = align(templates(scene), views, np.eye(4), AlignConfig(stages=STAGES), 6.0)
+    assert early.iterations < 0.7 * full.iterations, (early.iterations, full.iterations)
+    dt, dr = errors(early.T_cr, full.T_cr)
+    assert dt < 1e-4 and dr < 1e-3, (dt, dr)
+    dt, dr = errors(early.T_cr, T_true)
+    assert dt < 0.005 and dr < 0.05, (dt, dr)

@@ -63,3 +63,22 @@ def test_projection_part_of_the_jacobian_against_finite_differences():
         um = CAMERA.project(P @ exp_se3(-xi)[:3, :3].T + exp_se3(-xi)[:3, 3])
         d = np.sum(grad * (up - um) / (2 * h), axis=1)
         np.testing.assert_allclose(J[:, k], d, rtol=1e-5, atol=1e-6)
+
+
+def test_keypoint_depths_are_those_of_the_nearest_z_buffer_pixel():
+    from tracking.template import nearest_depth
+
+    rng = np.random.default_rng(5)
+    zbuf = np.zeros((40, 50), np.float32)
+    zbuf.flat[rng.choice(zbuf.size, 60, replace=False)] = rng.uniform(1.0, 9.0, 60)
+    u, v = rng.integers(0, 50, 300), rng.integers(0, 40, 300)
+    got = nearest_depth(zbuf, u, v, max_radius_px=60)
+    zv, zu = np.nonzero(zbuf > 0)
+    d2 = (u[:, None] - zu[None]) ** 2 + (v[:, None] - zv[None]) ** 2
+    # against brute force: the found pixel is at the minimal distance (ties may pick either)
+    best = d2.min(axis=1)
+    found = np.array([d2[i][zbuf[zv, zu] == got[i]].min() for i in range(len(u))])
+    np.testing.assert_array_equal(found, best)
+    # beyond the search radius: NaN
+    far = nearest_depth(zbuf, np.array([0]), np.array([0]), max_radius_px=0)
+    assert np.isnan(far[0]) == (zbuf[0, 0] == 0)
