@@ -4,6 +4,7 @@
    (2-40 m), frames of ``--events`` events (default 50k: the segments' projections at the frame's
    pose plus 10 % noise events) and ``--keypoints`` template keypoints (default 20k), the camera
    moving 7 m/s forward between frames. Median over the frames after a warm-up that compiles.
+   The same frames again with full LM convergence (``rejected_step_tol_* = 0``): the early stop's gain.
 2. **Real-time factor** of offline tracking through a simulated street drive (default 10 s at half
    DSEC resolution, maps from GT depth; ``--map-source argmax`` for the foundation's argmax depth):
    tracking wall time / sequence time, with ATE / ARE (SE(3)-aligned and raw) against GT.
@@ -34,6 +35,7 @@ from sequences.dsec.sequence import open_dsec_sequence
 from sequences.registry import cache_root, spec_key
 from sequences.synthetic.generate import SyntheticSequenceSpec, generate_synthetic_sequence
 from slam.offline_tracking import OfflineTrackingConfig, convergence_basin, run_offline_tracking
+from tracking.align import AlignConfig
 from tracking.tracker import EdgeTracker, TrackerConfig
 
 
@@ -74,14 +76,19 @@ def dsec_size_frames(rng, cam, points, n_frames, n_events):
     return frames, poses
 
 
-def bench_pose_updates(n_events: int, n_keypoints: int, n_frames: int = 12) -> dict:
+def bench_pose_updates(
+    n_events: int, n_keypoints: int, n_frames: int = 12, align: AlignConfig | None = None
+) -> dict:
     rng = np.random.default_rng(0)
     cam = PinholeCamera(553.0, 553.0, 319.5, 239.5, (640, 480))
     v, u = np.mgrid[0:480, 0:640].astype(np.float32)
     table = UndistortionTable(np.stack([u, v], axis=-1), cam.K)
     points = segment_scene(rng)
     frames, poses = dsec_size_frames(rng, cam, points, n_frames + 2, n_events)
-    cfg = TrackerConfig(events_per_frame=n_events, max_keypoints=n_keypoints, events_per_reference=200_000)
+    cfg = TrackerConfig(
+        events_per_frame=n_events, max_keypoints=n_keypoints, events_per_reference=200_000,
+        align=align or AlignConfig(),
+    )  # fmt: skip
     tracker = EdgeTracker(cam, table, cfg)
     tracker.set_map(points)
     tracker.reset(poses[0], int(np.median(frames[0].t_us)), np.array([0, 0, 7.0, 0, 0, 0]))
@@ -143,6 +150,16 @@ def main() -> None:
         f"median error {100 * speed['trans_err_median_m']:.2f} cm"
     )
 
+    full = bench_pose_updates(
+        args.events, args.keypoints, align=AlignConfig(rejected_step_tol_rad=0.0, rejected_step_tol_rel=0.0)
+    )
+    print(
+        f"  the same frames converged fully (no early stop on a small rejected step): "
+        f"{full['frame_ms_median']:.1f} ms/frame, {full['iterations_median']:.0f} iterations, median error "
+        f"{100 * full['trans_err_median_m']:.2f} cm; early stop speed-up "
+        f"{full['frame_ms_median'] / speed['frame_ms_median']:.2f}x"
+    )
+
     seq = open_dsec_sequence(street_root(args))
     res = run_offline_tracking(seq, OfflineTrackingConfig(map_source=args.map_source))
     w, h = seq.rig.cameras["left"].resolution_wh
@@ -174,6 +191,7 @@ def main() -> None:
     out = {
         "pose_updates_per_s": round(speed["pose_updates_per_s"], 2),
         "frame_ms_median": round(speed["frame_ms_median"], 2),
+        "frame_ms_median_full_convergence": round(full["frame_ms_median"], 2),
         "keypoints": speed["keypoints_median"],
         "realtime_factor": round(res.realtime_factor, 3),
         "street_resolution": f"{w}x{h}",

@@ -59,10 +59,12 @@ class AlignConfig:
         step_tol_rad, step_tol_rel: convergence on the step (rotation [rad]; translation / median depth).
         cost_tol: convergence on the relative decrease of the robust cost.
         rejected_step_tol_rad, rejected_step_tol_rel: a rejected step smaller than this (rotation [rad];
-            translation / median depth) ends the stage. Below about 0.05 px of image motion the cost is
-            rough (bilinear kinks, keypoints entering and leaving the view, the gate), so ever more
-            damped steps only probe that roughness: without this rule, two thirds of the evaluations
-            were such rejections (median 9 rejected of 13 per stage on the synthetic street).
+            translation / median depth) ends the stage (1e-4 rad: 0.06 px at DSEC's 640x480). At that
+            scale the cost is rough (bilinear kinks, keypoints entering and leaving the view, the
+            gate), so ever more damped steps only probe the roughness: without this rule two thirds of
+            the evaluations were such rejections (median 9 rejected of 13 per stage on the synthetic
+            street), for the same ATE. 0 turns it off (the relocaliser does, to rank its hypotheses
+            by fully converged costs).
         inlier_threshold: |r| below this counts a keypoint as an inlier (diagnostics only).
         skip_outside: skip residuals outside their view, as EVO (default). False counts them with E = 0
             (a sum over a fixed set), which pulls map parts that leave the view inwards: on the 10 s

@@ -47,28 +47,32 @@ def level_coordinates(xy: np.ndarray, level: int) -> np.ndarray:
     return ((xy.astype(np.float32) + 0.5) * s - 0.5).astype(np.float32)
 
 
+@numba.njit(nogil=True, cache=True, inline="always")
+def splat_one(x, y, out) -> None:
+    """Add the bilinear votes of one point (x, y) [px, float32] to ``out`` (h, w) float32."""
+    h, w = out.shape
+    if not (x > -1.0 and y > -1.0 and x < w and y < h):  # also rejects NaN
+        return
+    x0 = int(np.floor(x))
+    y0 = int(np.floor(y))
+    ax = x - x0
+    ay = y - y0
+    if 0 <= y0 < h:
+        if 0 <= x0 < w:
+            out[y0, x0] += (1.0 - ax) * (1.0 - ay)
+        if 0 <= x0 + 1 < w:
+            out[y0, x0 + 1] += ax * (1.0 - ay)
+    if 0 <= y0 + 1 < h:
+        if 0 <= x0 < w:
+            out[y0 + 1, x0] += (1.0 - ax) * ay
+        if 0 <= x0 + 1 < w:
+            out[y0 + 1, x0 + 1] += ax * ay
+
+
 @numba.njit(nogil=True, cache=True)
 def _splat_bilinear(xy: np.ndarray, out: np.ndarray) -> None:
-    h, w = out.shape
     for i in range(xy.shape[0]):
-        x = xy[i, 0]
-        y = xy[i, 1]
-        if not (x > -1.0 and y > -1.0 and x < w and y < h):  # also rejects NaN
-            continue
-        x0 = int(np.floor(x))
-        y0 = int(np.floor(y))
-        ax = x - x0
-        ay = y - y0
-        if 0 <= y0 < h:
-            if 0 <= x0 < w:
-                out[y0, x0] += (1.0 - ax) * (1.0 - ay)
-            if 0 <= x0 + 1 < w:
-                out[y0, x0 + 1] += ax * (1.0 - ay)
-        if 0 <= y0 + 1 < h:
-            if 0 <= x0 < w:
-                out[y0 + 1, x0] += (1.0 - ax) * ay
-            if 0 <= x0 + 1 < w:
-                out[y0 + 1, x0 + 1] += ax * ay
+        splat_one(xy[i, 0], xy[i, 1], out)
 
 
 def splat_bilinear(xy: np.ndarray, shape_hw: tuple[int, int], clamp: float | None = 1.0) -> np.ndarray:

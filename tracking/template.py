@@ -30,7 +30,7 @@ import numpy as np
 
 from geometry.camera import PinholeCamera
 from geometry.se3 import inverse, transform_points
-from tracking.event_image import blur_normalised, splat_bilinear
+from tracking.event_image import blur_normalised, splat_one
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,11 +63,30 @@ class Template:
 
 
 @numba.njit(nogil=True, cache=True)
-def _zbuffer(u: np.ndarray, v: np.ndarray, z: np.ndarray, occ: np.ndarray, zbuf: np.ndarray) -> None:
-    for i in range(u.shape[0]):
-        if occ[v[i], u[i]] == 0.0 or z[i] < zbuf[v[i], u[i]]:
-            zbuf[v[i], u[i]] = z[i]
-        occ[v[i], u[i]] = 1.0
+def _render(points, fx, fy, cx, cy, z_min, bilinear, occ, zbuf) -> int:
+    """Project points (N, 3); z-buffer the nearest depth at the rounded pixel; occupancy as bilinear
+    votes (unclamped) or 1 at the rounded pixel. Returns the number of points on a rounded pixel."""
+    h, w = occ.shape
+    n_inside = 0
+    for i in range(points.shape[0]):
+        z = points[i, 2]
+        if not z > z_min:
+            continue
+        uf = fx * points[i, 0] / z + cx
+        vf = fy * points[i, 1] / z + cy
+        if bilinear:
+            splat_one(np.float32(uf), np.float32(vf), occ)
+        u, v = np.rint(uf), np.rint(vf)
+        if not (u >= 0 and u < w and v >= 0 and v < h):
+            continue
+        ui, vi = int(u), int(v)
+        n_inside += 1
+        zf = np.float32(z)
+        if zbuf[vi, ui] == 0.0 or zf < zbuf[vi, ui]:  # depths are > z_min >= 0: 0 is "empty"
+            zbuf[vi, ui] = zf
+        if not bilinear:
+            occ[vi, ui] = 1.0
+    return n_inside
 
 
 def render_occupancy(
@@ -91,20 +110,10 @@ def render_occupancy(
     zbuf = np.zeros((h, w), np.float32)
     if len(points_ref) == 0:
         return occ, zbuf, 0
-    p = np.asarray(points_ref, np.float64)
-    front = p[:, 2] > z_min_m
-    p = p[front]
-    u = np.rint(camera.fx * p[:, 0] / p[:, 2] + camera.cx)
-    v = np.rint(camera.fy * p[:, 1] / p[:, 2] + camera.cy)
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
-    _zbuffer(ui, vi, p[inside, 2].astype(np.float32), occ, zbuf)
-    if bilinear:
-        uv = np.stack(
-            [camera.fx * p[:, 0] / p[:, 2] + camera.cx, camera.fy * p[:, 1] / p[:, 2] + camera.cy], 1
-        )
-        occ = splat_bilinear(uv.astype(np.float32), (h, w), clamp=1.0)
-    return occ, zbuf, int(np.count_nonzero(inside))
+    p = np.ascontiguousarray(points_ref, np.float64)
+    n = _render(p, camera.fx, camera.fy, camera.cx, camera.cy, float(max(z_min_m, 0.0)), bilinear, occ, zbuf)
+    np.minimum(occ, np.float32(1.0), out=occ)
+    return occ, zbuf, n
 
 
 @numba.njit(nogil=True, cache=True)
@@ -135,7 +144,8 @@ def _nearest_depths(zbuffer, u, v, max_radius, out):
 
 def nearest_depth(zbuffer: np.ndarray, u: np.ndarray, v: np.ndarray, max_radius_px: int) -> np.ndarray:
     """(K,) float64 depth of the z-buffer pixel (> 0) nearest to each pixel (u, v) (K,) int [px], NaN
-    where none lies within ``max_radius_px`` (Chebyshev); of equally near ones the first in raster order.
+    where none lies within ``max_radius_px`` (Chebyshev); of equally near ones the first found (rings of
+    growing Chebyshev radius, each in raster order).
     """
     out = np.empty(len(u))
     if len(u):
