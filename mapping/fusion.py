@@ -76,17 +76,34 @@ def _flat(a: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(a).reshape(-1)
 
 
-def fuse_two(u: np.ndarray, v: np.ndarray, method: FusionMethod = "harmonic") -> np.ndarray:
+def _output(out: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    if out is None:
+        return np.empty(shape, np.float32)
+    if out.dtype != np.float32 or out.shape != shape or not out.flags.c_contiguous:
+        raise InputError(
+            f"fusion out= must be C-contiguous float32 of shape {shape}, got {out.dtype} {out.shape}"
+        )
+    return out
+
+
+def fuse_two(
+    u: np.ndarray, v: np.ndarray, method: FusionMethod = "harmonic", out: np.ndarray | None = None
+) -> np.ndarray:
     """Fuse two (D, H, W) float32 volumes voxel by voxel.
 
     Methods: ``min``; ``harmonic`` 2uv/(u+v+0.1) (default); ``geometric`` sqrt(uv); ``arithmetic``
     (u+v)/2; ``rms`` sqrt((u²+v²)/2); ``max``.
+
+    ``out`` (optional) receives the result and may be ``u`` or ``v`` itself: writing over an input
+    spares allocating and first touching a volume as large as a DSI (70 ms of a 90 ms fusion at
+    640x480x100 in a busy process).
     """
     if method not in _KERNELS:
         raise InputError(f"fusion method must be one of {sorted(_KERNELS)}, got {method!r}")
     shape = u.shape
-    out = np.empty(shape, np.float32)
-    _KERNELS[method](_flat(u, "u", shape), _flat(v, "v", shape), out.reshape(-1))
+    flat_u, flat_v = _flat(u, "u", shape), _flat(v, "v", shape)
+    out = _output(out, shape)
+    _KERNELS[method](flat_u, flat_v, out.reshape(-1))
     return out
 
 
@@ -98,25 +115,36 @@ def _harmonic_next(fused: np.ndarray, w: np.ndarray, n: int, out: np.ndarray) ->
         out[i] = np.float32(n) * a * w[i] / (a + w[i] + HARMONIC_EPS)
 
 
-def fuse(volumes: Sequence[np.ndarray], method: FusionMethod = "harmonic") -> np.ndarray:
+def fuse(
+    volumes: Sequence[np.ndarray], method: FusionMethod = "harmonic", out: np.ndarray | None = None
+) -> np.ndarray:
     """Fuse the DSIs of 1, 2 or 3 cameras.
 
     With three cameras the harmonic mean is MC-EMVS' recursive form (``n a w / (a + w + 0.1)`` with
     ``a = h / (n - 1)``), ≈ 3 / (1/u + 1/v + 1/w); min and max apply pairwise. MC-EMVS silently skips
-    the third camera for the other means; here they raise instead.
+    the third camera for the other means; here they raise instead. ``out``: as in :func:`fuse_two`
+    (it may be the first or second of ``volumes``).
     """
     if not 1 <= len(volumes) <= 3:
         raise InputError(f"fusion takes the DSIs of 1 to 3 cameras, got {len(volumes)}")
+    shape = volumes[0].shape
     if len(volumes) == 1:
-        return _flat(volumes[0], "u", volumes[0].shape).reshape(volumes[0].shape).copy()
-    fused = fuse_two(volumes[0], volumes[1], method)
+        single = _flat(volumes[0], "u", shape).reshape(shape)
+        if out is None:
+            return single.copy()
+        out = _output(out, shape)
+        if out is not volumes[0]:
+            out[...] = single
+        return out
+    if len(volumes) == 3 and method not in ("min", "max", "harmonic"):
+        raise InputError(f"three-camera fusion supports min, max and harmonic, not {method!r}")
+    if len(volumes) == 3 and out is volumes[2]:
+        raise InputError("fusion out= may be the first or second volume, not the third (read last)")
+    fused = fuse_two(volumes[0], volumes[1], method, out=out)
     if len(volumes) == 3:
         if method in ("min", "max"):
-            fused = fuse_two(fused, volumes[2], method)
-        elif method == "harmonic":
-            out = np.empty_like(fused)
-            _harmonic_next(fused.reshape(-1), _flat(volumes[2], "w", fused.shape), 3, out.reshape(-1))
-            fused = out
+            fused = fuse_two(fused, volumes[2], method, out=fused)
         else:
-            raise InputError(f"three-camera fusion supports min, max and harmonic, not {method!r}")
+            w = _flat(volumes[2], "w", shape)
+            _harmonic_next(fused.reshape(-1), w, 3, fused.reshape(-1))
     return fused

@@ -20,7 +20,7 @@ import numpy as np
 
 from core.errors import InputError
 from events import EventArray
-from geometry.camera import CameraModel, PinholeCamera, dsi_virtual_camera
+from geometry.camera import CameraModel, PinholeCamera, UndistortionTable, dsi_virtual_camera
 from geometry.se3 import check_rigid
 from geometry.trajectory import Trajectory, format_time_range_s
 
@@ -142,6 +142,22 @@ class CameraRig:
             )
         object.__setattr__(self, "T_left_cam", extrinsics)
         object.__setattr__(self, "virtual_P", _read_only(P))
+        object.__setattr__(self, "_undistortion", {})
+
+    def virtual_undistortion(self, name: str) -> UndistortionTable:
+        """Camera ``name``'s raw pixels undistorted into ``virtual_P`` (read-only, computed once per
+        camera: ~30 ms at 640x480, and every window DSI builder and tracker needs it)."""
+        if name not in self.cameras:
+            raise InputError(f"the rig has no camera {name!r}; it has {sorted(self.cameras)}")
+        if name not in self._undistortion:
+            self._undistortion[name] = self.cameras[name].undistortion_table(self.virtual_P)
+        return self._undistortion[name]
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_undistortion": {}}  # tables are recomputed, not pickled
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
 
     @property
     def is_stereo(self) -> bool:

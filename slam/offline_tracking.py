@@ -27,6 +27,7 @@ from geometry.se3 import exp_se3, inverse, log_se3, transform_points
 from geometry.trajectory import Trajectory
 from mapping import SemiDenseDepth, argmax_depth, pixel_filter
 from mapping.derdnet import DerdNetCheckpoint, predict_depth, selection_mask
+from mapping.derdnet.fast_forward import check_precision
 from mapping.dsi import Dsi
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
@@ -62,12 +63,40 @@ def gt_depth_keyframe(
     t_map, depth = found
     cam = sequence.rig.dsi_camera
     if table is None:
-        table = sequence.rig.cameras["left"].undistortion_table(sequence.rig.virtual_P)
+        table = sequence.rig.virtual_undistortion("left")
     events = sequence.events["left"].read(t_map - half_window_us, t_map + half_window_us)
     votes = splat_bilinear(undistort_events(events, table), cam.shape_hw, clamp=None)
     d = np.where(votes >= min_votes, depth, np.nan).astype(np.float32)
     T = sequence.trajectory.interpolate(np.array([t_map]))[0]
     return Keyframe(t_map, SemiDenseDepth(d, votes.astype(np.float32), cam, T))
+
+
+@dataclass(frozen=True)
+class MapNetworks:
+    """How keyframe maps run the DERD-Net ensemble.
+
+    Attributes:
+        members: use the first N members of the ensemble (None: all). Each member is one forward
+            pass, most of a keyframe's mapping time: one member maps twice as fast as the shipped pair,
+            for an F_orig mean error 2 % and median error 18 % higher on the synthetic street (the
+            "without EL" rows of the depth comparison).
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
+        precision: ``"float32"`` or ``"bfloat16"`` (see :mod:`mapping.derdnet.fast_forward`).
+    """
+
+    members: int | None = None
+    device: str = "cpu"
+    precision: str = "float32"
+
+    def __post_init__(self) -> None:
+        if self.members is not None and (not isinstance(self.members, int) or self.members < 1):
+            raise ConfigError(f"map members (--map-members) must be an integer >= 1, got {self.members!r}")
+        check_precision(self.precision)
+
+    def select(self, derdnet: SequenceOf[DerdNetCheckpoint]) -> list[DerdNetCheckpoint]:
+        """The members to run: the first ``members`` of ``derdnet`` (all when there are fewer)."""
+        nets = list(derdnet)
+        return nets if self.members is None else nets[: self.members]
 
 
 def keyframe_depth(
@@ -76,12 +105,15 @@ def keyframe_depth(
     filter_name: str,
     dataset: str,
     derdnet: SequenceOf[DerdNetCheckpoint],
+    networks: MapNetworks = MapNetworks(),
 ) -> SemiDenseDepth:
     """Keyframe depth of a DSI: MC-EMVS argmax (``"argmax"``) or DERD-Net at the selected pixels."""
     if map_source == "argmax":
         return argmax_depth(dsi)
     mask = selection_mask(dsi.votes, pixel_filter(filter_name, dataset))
-    return predict_depth(dsi, mask, list(derdnet))
+    return predict_depth(
+        dsi, mask, networks.select(derdnet), device=networks.device, precision=networks.precision
+    )
 
 
 def tracking_errors(sequence: Sequence, results: list[TrackResult], alignment: str) -> TrajectoryErrors:
@@ -136,6 +168,7 @@ class OfflineTrackingConfig:
             ``OfflineTrackingResult.gt_restarts``; report the count with the errors.
         gt_mask_half_window_us: ``gt`` maps keep GT depth where events of ±this window fall.
         dsi: DSI parameters for ``argmax`` (monocular DSIs are cheaper; default stereo as the paper).
+        networks: how ``derdnet`` keyframe maps run the ensemble (members, device, precision).
     """
 
     map_source: Literal["gt", "argmax", "derdnet"] = "gt"
@@ -151,6 +184,7 @@ class OfflineTrackingConfig:
     gt_restart: bool = False
     gt_mask_half_window_us: int = 10_000
     dsi: DsiConfig = field(default_factory=DsiConfig)
+    networks: MapNetworks = field(default_factory=MapNetworks)
 
     def __post_init__(self) -> None:
         if self.map_source not in ("gt", "argmax", "derdnet"):
@@ -239,11 +273,11 @@ def run_offline_tracking(
     tcfg = config.tracker or TrackerConfig.for_resolution(camera.resolution_wh, use_right=config.use_right)
     tcfg = replace(tcfg, relocalize=config.relocalize)
     rig = sequence.rig
-    left_table = rig.cameras["left"].undistortion_table(rig.virtual_P)
+    left_table = rig.virtual_undistortion("left")
     right = None
     if config.use_right and rig.is_stereo:
         right = (
-            rig.cameras["right"].undistortion_table(rig.virtual_P),
+            rig.virtual_undistortion("right"),
             np.linalg.inv(rig.T_left_cam["right"]),
         )
     tracker = EdgeTracker(camera, left_table, tcfg, right=right)
@@ -290,13 +324,13 @@ def run_offline_tracking(
         if builder is None:
             kf = gt_depth_keyframe(sequence, t_key, config.gt_mask_half_window_us, table=left_table)
         else:
-            window = builder.build(t_key)
+            window = builder.build(t_key, keep_cameras=keyframe_mapper is not None)
             fused = window.fused
             if keyframe_mapper is not None:
                 depth = keyframe_mapper(window)
             else:
                 depth = keyframe_depth(
-                    fused, config.map_source, config.pixel_filter, sequence.dataset, derdnet
+                    fused, config.map_source, config.pixel_filter, sequence.dataset, derdnet, config.networks
                 )
             kf = Keyframe(t_key, depth)
         local_map.add_keyframe(kf)
@@ -414,7 +448,7 @@ def convergence_basin(
     # The perturbation is the whole correction here, so the divergence check (a large correction
     # from the prediction) is off: this measures convergence itself.
     cfg = replace(cfg, max_jump_deg=360.0, max_jump_rel=1e9)
-    table = sequence.rig.cameras["left"].undistortion_table(sequence.rig.virtual_P)
+    table = sequence.rig.virtual_undistortion("left")
     kf = gt_depth_keyframe(sequence, t_key_us, table=table)
     local_map = LocalMap(max_keyframes=1, min_neighbors=0)
     local_map.add_keyframe(kf)

@@ -40,7 +40,14 @@ from mapping.dsi import Dsi
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
 from slam.observer import NullObserver, SlamObserver, keyframe_view, pose_update
-from slam.offline_tracking import TrackingCounts, gt_start, keyframe_depth, tracking_camera, tracking_errors
+from slam.offline_tracking import (
+    MapNetworks,
+    TrackingCounts,
+    gt_start,
+    keyframe_depth,
+    tracking_camera,
+    tracking_errors,
+)
 from slam.window_dsi import DsiConfig, WindowDsiBuilder
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult
 
@@ -87,6 +94,7 @@ class OnlineConfig:
             No new keyframe starts while one is being made.
         parallel_mapping: build keyframes in a mapping thread while tracking goes on (needs
             ``map_latency_windows >= 1``; the same poses as without, in less wall-clock time).
+        networks: how ``derdnet`` keyframe maps run the ensemble (members, device, precision).
     """
 
     map_source: Literal["derdnet", "argmax"] = "derdnet"
@@ -103,6 +111,7 @@ class OnlineConfig:
     relocalize: bool = True
     map_latency_windows: int = 0
     parallel_mapping: bool = False
+    networks: MapNetworks = field(default_factory=MapNetworks)
 
     def __post_init__(self) -> None:
         if self.map_source not in ("derdnet", "argmax"):
@@ -199,7 +208,7 @@ def run_online(
     tcfg = config.tracker or TrackerConfig.for_resolution(camera.resolution_wh)
     tracker = EdgeTracker(
         camera,
-        rig.cameras["left"].undistortion_table(rig.virtual_P),
+        rig.virtual_undistortion("left"),
         replace(tcfg, relocalize=config.relocalize),
     )
     gt_builder = WindowDsiBuilder(sequence, config.dsi)
@@ -214,12 +223,14 @@ def run_online(
     )
 
     def _depth(dsi: Dsi) -> SemiDenseDepth:
-        return keyframe_depth(dsi, config.map_source, config.pixel_filter, sequence.dataset, derdnet)
+        return keyframe_depth(
+            dsi, config.map_source, config.pixel_filter, sequence.dataset, derdnet, config.networks
+        )
 
     # Bootstrap: the first window's DSI on GT poses, the tracker at the GT pose there.
     loop_start = start = time.perf_counter()
     t_first = int(candidates[0])
-    first_dsi = gt_builder.build(t_first).fused
+    first_dsi = gt_builder.build(t_first, keep_cameras=False).fused
     first = Keyframe(t_first, _depth(first_dsi))
     local_map.add_keyframe(first)
     tracker.set_map(local_map.points)
@@ -245,7 +256,8 @@ def run_online(
 
     def build_keyframe(tracked: Trajectory, t_key: int) -> tuple[Dsi, SemiDenseDepth, float]:
         begin = time.perf_counter()
-        dsi = WindowDsiBuilder(sequence, config.dsi, trajectory=tracked).build(t_key).fused
+        builder = WindowDsiBuilder(sequence, config.dsi, trajectory=tracked)
+        dsi = builder.build(t_key, keep_cameras=False).fused
         return dsi, _depth(dsi), time.perf_counter() - begin
 
     def insert(job: _PendingKeyframe) -> float:

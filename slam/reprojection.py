@@ -32,7 +32,7 @@ from slam.depth_comparison import (
     comparison_dsi_config,
     run_depth_comparison,
 )
-from slam.offline_tracking import keyframe_depth
+from slam.offline_tracking import MapNetworks, keyframe_depth
 from slam.window_dsi import DsiConfig, WindowDsi
 
 # report.json names of the comparison's methods (the ensemble when there is one, else the member)
@@ -112,6 +112,7 @@ class GtPoseWindows:
         self.evaluator = WindowEvaluator(sequence, self.weights, planes, config, (cameras,))
         self.sequence, self.cameras, self.map_filter = sequence, cameras, map_filter
         self.on_window = on_window
+        self.networks = MapNetworks(device=config.device, precision=config.precision)
 
     def __call__(self, window: WindowDsi) -> SemiDenseDepth:
         """The keyframe depth of a window (evaluated for the ``gt`` rows when it has ground truth)."""
@@ -119,7 +120,7 @@ class GtPoseWindows:
         dsi = window.fused if self.cameras == "stereo" else window.per_camera["left"]
         gt = self.evaluator.ground_truth(window.t_ref_us)
         if gt is None:
-            return keyframe_depth(dsi, "derdnet", self.map_filter, self.sequence.dataset, nets)
+            return keyframe_depth(dsi, "derdnet", self.map_filter, self.sequence.dataset, nets, self.networks)
         self.evaluator.timings_s["dsi"] += sum(window.timings_s.values())
         maps = self.evaluator.evaluate(window, gt)
         if self.on_window is not None:

@@ -47,7 +47,7 @@ class WindowDsi:
     Attributes:
         t_ref_us: time of the reference view.
         window_us: [start, end) of the events.
-        per_camera: each camera's DSI, all on the same grid.
+        per_camera: each camera's DSI, all on the same grid (empty when the build did not keep them).
         fused: the fused DSI (the left DSI itself when monocular).
         num_events: events per camera.
         timings_s: ``{"dsi": ..., "fusion": ...}`` wall-clock seconds.
@@ -88,7 +88,7 @@ class WindowDsiBuilder:
         names = ["left", "right"] if self.config.cameras == "stereo" else ["left"]
         self._cameras = {}
         for name in names:
-            table = rig.cameras[name].undistortion_table(rig.virtual_P)
+            table = rig.virtual_undistortion(name)
             trajectory_cam = (
                 self.trajectory if name == "left" else self.trajectory.right_multiply(rig.T_left_cam[name])
             )
@@ -108,8 +108,12 @@ class WindowDsiBuilder:
             t0, t1, anchor_us=self.sequence.window_grid_origin_us
         )
 
-    def build(self, t_ref_us: int) -> WindowDsi:
-        """The DSIs of the window whose reference view is at ``t_ref_us``."""
+    def build(self, t_ref_us: int, keep_cameras: bool = True) -> WindowDsi:
+        """The DSIs of the window whose reference view is at ``t_ref_us``.
+
+        ``keep_cameras=False`` fuses stereo DSIs over the left one and returns no per-camera DSIs (for
+        callers that only use the fused one: it spares allocating a third volume).
+        """
         t_ref_us = int(t_ref_us)
         w0, w1 = self.sequence.dsi_windows.window_at(t_ref_us)
         if not self.trajectory.covers(w0, w1):
@@ -128,6 +132,10 @@ class WindowDsiBuilder:
         if len(per_camera) == 1:
             fused = per_camera["left"]
         else:
-            fused = Dsi(fuse([d.votes for d in per_camera.values()], self.config.fusion), grid)
+            volumes = [d.votes for d in per_camera.values()]
+            out = None if keep_cameras else volumes[0]
+            fused = Dsi(fuse(volumes, self.config.fusion, out=out), grid)
+        if not keep_cameras:
+            per_camera = {}
         t_fusion = time.perf_counter() - t_start - t_dsi
         return WindowDsi(t_ref_us, (w0, w1), per_camera, fused, counts, {"dsi": t_dsi, "fusion": t_fusion})

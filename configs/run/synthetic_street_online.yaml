@@ -7,8 +7,13 @@ filter: orig
 num-planes: 100
 alignment: se3
 # A keyframe when the camera has moved 5 % of the median scene depth (or the map covers under 70 % of
-# what it covered from the last keyframe). Over 1-4 s on 2 cores: 16 keyframes, unaligned ATE 5.5 cm,
-# whole loop 10x slower than real time; 0.2 gives 6 keyframes, 9.0 cm, 6x.
+# what it covered from the last keyframe), and only when the mapper is free.
 keyframe-ratio: 0.05
-map-latency: 0
-parallel-mapping: false
+# Keyframes are built in a mapping thread beside the tracker and enter the map 2 DSI windows (0.2 s of
+# sequence time) after their keyframe time: the same poses on any machine. One ensemble member per
+# keyframe map halves the network time. Over 1-4 s on 2 cores: 10 keyframes, unaligned ATE 5.9 cm /
+# ARE 0.33°, whole loop 3.5-4.0x slower than real time. Sequential mapping with the full ensemble
+# (--no-parallel-mapping --map-latency 0 --map-members 2): 16 keyframes, 5.6 cm / 0.46°, 7.8-8.4x.
+map-latency: 2
+parallel-mapping: true
+map-members: 1

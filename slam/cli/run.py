@@ -53,7 +53,12 @@ from slam.depth_comparison import (
     default_weights,
 )
 from slam.observer import NullObserver, ObserverGroup
-from slam.offline_tracking import OfflineTrackingConfig, OfflineTrackingResult, run_offline_tracking
+from slam.offline_tracking import (
+    MapNetworks,
+    OfflineTrackingConfig,
+    OfflineTrackingResult,
+    run_offline_tracking,
+)
 from slam.online_slam import OnlineConfig, OnlineResult, run_online
 from slam.reprojection import GtPoseWindows, depth_by_pose_source
 from slam.run_folder import run_folder
@@ -172,8 +177,16 @@ def _parser() -> argparse.ArgumentParser:
         "--precision",
         choices=["float32", "bfloat16"],
         default="float32",
-        help="DERD-Net arithmetic of the depth comparison and of the reprojection run's keyframe maps "
+        help="DERD-Net arithmetic of the depth comparison and of every keyframe map "
         "(bfloat16: ~1.5x faster with AMX, mm changes)",
+    )
+    parser.add_argument(
+        "--map-members",
+        type=int,
+        default=None,
+        metavar="N",
+        help="offline / online: keyframe maps run the first N DERD-Net ensemble members (default: all; "
+        "1 maps twice as fast, depth error a little higher)",
     )
     return parser
 
@@ -193,6 +206,7 @@ def track(
         "t1_us": None if time_range is None else time_range[1],
         "dsi": DsiConfig(num_planes=args.num_planes, cameras="left" if args.monocular else "stereo"),
         "relocalize": args.relocalize,
+        "networks": _keyframe_networks(args),
     }
     nets = _map_networks(weights)
     if args.mode == "online":
@@ -208,6 +222,11 @@ def track(
         observer=observer,
         keyframe_mapper=gt_windows,
     )
+
+
+def _keyframe_networks(args: argparse.Namespace) -> MapNetworks:
+    """How offline and online keyframe maps run DERD-Net."""
+    return MapNetworks(members=args.map_members, device=args.device, precision=args.precision)
 
 
 def _online_schedule(args: argparse.Namespace) -> dict:
@@ -317,6 +336,7 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
         )
     if args.mode == "online" and args.map_source == "gt":
         raise ConfigError("--mode online maps from tracked poses: use --map-source derdnet or argmax")
+    _keyframe_networks(args)  # a bad member count fails before the run folder exists
     if args.mode == "online":
         OnlineConfig(**_online_schedule(args))  # bad schedules fail before the run folder exists
     name = Path(args.sequence).name if Path(args.sequence).is_dir() else args.sequence

@@ -147,3 +147,36 @@ def test_third_volume_mismatch_raises():
         fuse([U, V, V[:1].copy()])
     with pytest.raises(InputError, match="DSI w must be float32"):
         fuse([U, V, V.astype(np.float64)])
+
+
+@pytest.mark.parametrize("method", sorted(EXPECTED))
+def test_fusion_written_over_an_input_equals_a_fresh_result(method):
+    fresh = fuse_two(U, V, method)
+    u, v = U.copy(), V.copy()
+    out = fuse_two(u, v, method, out=u)
+    assert out is u
+    np.testing.assert_array_equal(out, fresh)
+    np.testing.assert_array_equal(v, V)  # the other input is untouched
+    w = V.copy()
+    assert fuse([U, w], method, out=w) is w
+    np.testing.assert_array_equal(w, fresh)
+
+
+def test_three_camera_fusion_over_the_first_volume_equals_a_fresh_result():
+    W = np.abs(U - V) + 0.5
+    for method in ("harmonic", "min", "max"):
+        fresh = fuse([U, V, W], method)
+        u = U.copy()
+        np.testing.assert_array_equal(fuse([u, V, W], method, out=u), fresh)
+    with pytest.raises(InputError, match="not the third"):
+        fuse([U, V, W], out=W)
+
+
+def test_fusion_output_must_fit():
+    with pytest.raises(InputError, match="out= must be C-contiguous float32 of shape"):
+        fuse_two(U, V, out=np.empty((2, 2, 4), np.float32))
+    with pytest.raises(InputError, match="float32"):
+        fuse_two(U, V, out=np.empty(U.shape, np.float64))
+    single = np.empty_like(U)
+    assert fuse([U], out=single) is single
+    np.testing.assert_array_equal(single, U)

@@ -139,6 +139,21 @@ def test_rig_properties():
     assert not mono.is_stereo and mono.baseline_m == 0.0 and mono.camera_names == ("left",)
 
 
+def test_rig_undistortion_into_the_virtual_pinhole_is_computed_once():
+    rig = stereo_rig()
+    table = rig.virtual_undistortion("right")
+    assert rig.virtual_undistortion("right") is table and not table.undistorted_xy.flags.writeable
+    fresh = rig.cameras["right"].undistortion_table(rig.virtual_P)
+    np.testing.assert_array_equal(table.undistorted_xy, fresh.undistorted_xy)
+    np.testing.assert_array_equal(table.P, rig.virtual_P)
+    assert rig.virtual_undistortion("left") is not table  # one table per camera
+    with pytest.raises(InputError, match="no camera 'middle'"):
+        rig.virtual_undistortion("middle")
+    back = pickle.loads(pickle.dumps(rig))
+    assert back._undistortion == {}  # not pickled
+    np.testing.assert_array_equal(back.virtual_undistortion("right").undistorted_xy, table.undistorted_xy)
+
+
 @pytest.mark.parametrize(
     ("cameras", "extrinsics", "virtual_P", "match"),
     [

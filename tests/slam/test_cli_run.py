@@ -136,9 +136,9 @@ def test_reprojection_on_derdnet_keyframes_reuses_their_gt_windows(
     built = {"gt": [], "other": []}
     plain_build = WindowDsiBuilder.build
 
-    def counting_build(self, t_ref_us):
+    def counting_build(self, t_ref_us, **options):
         built["other" if self.sequence.pose_source == "tracked" else "gt"].append(int(t_ref_us))
-        return plain_build(self, t_ref_us)
+        return plain_build(self, t_ref_us, **options)
 
     monkeypatch.setattr(WindowDsiBuilder, "build", counting_build)
     base = ["--sequence", str(small_street_long_root), "--threads", "1", "--max-windows", "2"]
@@ -182,3 +182,11 @@ def test_online_parallel_mapping_flags(small_street_long_root, tmp_path, capsys)
     assert main([*base, "--parallel-mapping", "--map-latency", "0", "--out", str(tmp_path / "bad")]) == 2
     assert "map_latency_windows >= 1" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_bad_member_count_fails_before_the_run_folder(small_street_long_root, tmp_path, capsys):
+    out = tmp_path / "bad"
+    argv = ["--sequence", str(small_street_long_root), "--mode", "online", "--map-members", "0"]
+    assert main([*argv, "--out", str(out)]) == 2
+    assert "--map-members" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob(".bad.partial-*"))

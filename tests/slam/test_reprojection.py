@@ -5,13 +5,15 @@ import pytest
 import torch
 from test_depth_comparison import CONFIG, tiny_checkpoint
 
-from core.errors import InputError
+from core.errors import ConfigError, InputError
 from geometry.trajectory import Trajectory
+from mapping import pixel_filter
+from mapping.derdnet import predict_depth, selection_mask
 from sequences.dsec.sequence import open_dsec_sequence
 from slam.depth_comparison import ComparisonWeights, run_depth_comparison
-from slam.offline_tracking import keyframe_depth
+from slam.offline_tracking import MapNetworks, keyframe_depth
 from slam.reprojection import GtPoseWindows, depth_by_pose_source
-from slam.window_dsi import WindowDsiBuilder
+from slam.window_dsi import DsiConfig, WindowDsiBuilder
 
 
 @pytest.fixture(scope="module")
@@ -116,3 +118,21 @@ def test_a_keyframe_window_without_ground_truth_still_gets_its_map(street, weigh
     plain = keyframe_depth(window.fused, "derdnet", "denser", street.dataset, weights.single)
     np.testing.assert_allclose(depth.depth_m, plain.depth_m, rtol=1e-6, equal_nan=True)
     assert np.isfinite(depth.depth_m).sum() > 0 and gt_windows.evaluator.windows_us == ()
+
+
+def test_keyframe_maps_can_run_fewer_ensemble_members(street, weights):
+    builder = WindowDsiBuilder(street, DsiConfig(num_planes=CONFIG.num_planes))
+    dsi = builder.build(int(builder.reference_times()[0]), keep_cameras=False).fused
+    both = keyframe_depth(dsi, "derdnet", "orig", street.dataset, weights.single)
+    first = keyframe_depth(dsi, "derdnet", "orig", street.dataset, weights.single, MapNetworks(members=1))
+    mask = selection_mask(dsi.votes, pixel_filter("orig", street.dataset))
+    alone = predict_depth(dsi, mask, [weights.single[0]])
+    np.testing.assert_array_equal(first.depth_m, alone.depth_m)  # the even member alone
+    finite = np.isfinite(first.depth_m)
+    assert finite.sum() > 100 and np.array_equal(finite, np.isfinite(both.depth_m))
+    assert np.abs(first.depth_m[finite] - both.depth_m[finite]).max() > 1e-3  # the odd one mattered
+    assert MapNetworks(members=5).select(weights.single) == list(weights.single)
+    with pytest.raises(ConfigError, match="--map-members"):
+        MapNetworks(members=0)
+    with pytest.raises(ConfigError, match="precision"):
+        MapNetworks(precision="float16")

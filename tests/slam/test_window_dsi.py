@@ -59,3 +59,15 @@ def test_monocular_sequence_cannot_build_stereo(seq):
     mono = replace(seq, rig=rig, events={"left": seq.events["left"]})
     with pytest.raises(ConfigError, match="monocular"):
         WindowDsiBuilder(mono, DsiConfig(cameras="stereo"))
+
+
+def test_a_build_without_per_camera_dsis_fuses_the_same_volume(seq):
+    builder = WindowDsiBuilder(seq, DsiConfig(num_planes=40))
+    t_ref = int(builder.reference_times()[0])
+    kept = builder.build(t_ref)
+    lean = builder.build(t_ref, keep_cameras=False)
+    assert lean.per_camera == {} and set(kept.per_camera) == {"left", "right"}
+    np.testing.assert_array_equal(lean.fused.votes, kept.fused.votes)
+    assert lean.num_events == kept.num_events and lean.fused.votes.max() > 0
+    # the kept build's cameras are its own volumes, not overwritten by the fusion
+    assert not np.array_equal(kept.per_camera["left"].votes, kept.fused.votes)
