@@ -60,7 +60,7 @@ from mapping.derdnet.inference import DEFAULT_BATCH_SIZE
 from mapping.derdnet.shipped import shipped_checkpoint_paths
 from sequences.registry import DSEC_DRIVES, MVSEC_SEQUENCES
 from sequences.sequence import Sequence
-from slam.window_dsi import DsiConfig, WindowDsi, WindowDsiBuilder
+from slam.window_dsi import DsiConfig, DsiVolumes, WindowDsi, WindowDsiBuilder
 
 CameraSetup = Literal["stereo", "monocular"]
 CAMERA_SETUPS: tuple[str, ...] = ("stereo", "monocular")
@@ -721,6 +721,7 @@ def run_depth_comparison(
         raise ConfigError(f"keep_maps must be a non-negative integer, got {keep_maps!r}")
     keep = {int(i) for i in np.linspace(0, len(times) - 1, min(keep_maps, len(times))).round()}
     evaluated, skipped, kept = [], [], []
+    volumes = DsiVolumes()  # a window's DSIs are done with once its maps are made
     with thread_limit(config.num_threads):
         bar = tqdm(times, desc=f"depth comparison {sequence.name}", unit="window", disable=not progress)
         for index, t_ref in enumerate(bar):
@@ -733,7 +734,7 @@ def run_depth_comparison(
             if evaluator.evaluated(t_ref):
                 continue
             t0 = time.perf_counter()
-            window = builder.build(t_ref)
+            window = builder.build(t_ref, volumes=volumes)
             evaluator.timings_s["dsi"] += time.perf_counter() - t0
             maps = evaluator.evaluate(window, gt)
             if on_window is not None:

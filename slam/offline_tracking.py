@@ -32,7 +32,7 @@ from mapping.dsi import Dsi
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
 from slam.observer import NullObserver, SlamObserver, keyframe_view, pose_update
-from slam.window_dsi import DsiConfig, WindowDsi, WindowDsiBuilder
+from slam.window_dsi import DsiConfig, DsiVolumes, WindowDsi, WindowDsiBuilder
 from tracking.event_image import splat_bilinear, undistort_events
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult
 
@@ -318,13 +318,14 @@ def run_offline_tracking(
         unit="keyframe",
         disable=not progress,
     )
+    volumes = DsiVolumes()  # each keyframe's DSIs are done with before the next one is built
     for index, (t_key, t_end) in enumerate(keyframes):
         start = time.perf_counter()
         fused = None
         if builder is None:
             kf = gt_depth_keyframe(sequence, t_key, config.gt_mask_half_window_us, table=left_table)
         else:
-            window = builder.build(t_key, keep_cameras=keyframe_mapper is not None)
+            window = builder.build(t_key, keep_cameras=keyframe_mapper is not None, volumes=volumes)
             fused = window.fused
             if keyframe_mapper is not None:
                 depth = keyframe_mapper(window)

@@ -48,7 +48,7 @@ from slam.offline_tracking import (
     tracking_camera,
     tracking_errors,
 )
-from slam.window_dsi import DsiConfig, WindowDsiBuilder
+from slam.window_dsi import DsiConfig, DsiVolumes, WindowDsiBuilder
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackResult
 
 log = logging.getLogger(__name__)
@@ -230,7 +230,8 @@ def run_online(
     # Bootstrap: the first window's DSI on GT poses, the tracker at the GT pose there.
     loop_start = start = time.perf_counter()
     t_first = int(candidates[0])
-    first_dsi = gt_builder.build(t_first, keep_cameras=False).fused
+    volumes = DsiVolumes()  # one keyframe at a time, done with before the next one starts
+    first_dsi = gt_builder.build(t_first, keep_cameras=False, volumes=volumes).fused
     first = Keyframe(t_first, _depth(first_dsi))
     local_map.add_keyframe(first)
     tracker.set_map(local_map.points)
@@ -257,7 +258,7 @@ def run_online(
     def build_keyframe(tracked: Trajectory, t_key: int) -> tuple[Dsi, SemiDenseDepth, float]:
         begin = time.perf_counter()
         builder = WindowDsiBuilder(sequence, config.dsi, trajectory=tracked)
-        dsi = builder.build(t_key, keep_cameras=False).fused
+        dsi = builder.build(t_key, keep_cameras=False, volumes=volumes).fused
         return dsi, _depth(dsi), time.perf_counter() - begin
 
     def insert(job: _PendingKeyframe) -> float:

@@ -65,6 +65,35 @@ class WindowDsi:
         return self.fused.grid
 
 
+class DsiVolumes:
+    """A set of volumes that successive window builds write their DSIs into, instead of fresh ones.
+
+    A fresh 640x480x100 float32 volume costs a first touch of 123 MB (page faults) at every build,
+    about a quarter of a stereo window's build time in a busy process; a reused one only its zeroing.
+    The price: a window built into the set is valid only until the next build into it, so only callers
+    that are done with a window (its depth made, its observers told) before the next build share one.
+    """
+
+    def __init__(self) -> None:
+        self._volumes: dict[str, np.ndarray] = {}
+
+    def zeroed(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """The volume ``name`` of this shape (float32, C-contiguous), all zeros."""
+        volume = self._volumes.get(name)
+        if volume is None or volume.shape != shape:
+            volume = self._volumes[name] = np.zeros(shape, np.float32)
+        else:
+            volume.fill(0.0)
+        return volume
+
+    def empty(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """The volume ``name`` of this shape, contents undefined (to be overwritten)."""
+        volume = self._volumes.get(name)
+        if volume is None or volume.shape != shape:
+            volume = self._volumes[name] = np.empty(shape, np.float32)
+        return volume
+
+
 class WindowDsiBuilder:
     """Builds window DSIs of one sequence with one pose source (ground truth or tracked poses).
 
@@ -108,11 +137,12 @@ class WindowDsiBuilder:
             t0, t1, anchor_us=self.sequence.window_grid_origin_us
         )
 
-    def build(self, t_ref_us: int, keep_cameras: bool = True) -> WindowDsi:
+    def build(self, t_ref_us: int, keep_cameras: bool = True, volumes: DsiVolumes | None = None) -> WindowDsi:
         """The DSIs of the window whose reference view is at ``t_ref_us``.
 
         ``keep_cameras=False`` fuses stereo DSIs over the left one and returns no per-camera DSIs (for
-        callers that only use the fused one: it spares allocating a third volume).
+        callers that only use the fused one: it spares a third volume). ``volumes``: build into this
+        set (the window is then valid only until the next build into it); None: fresh volumes.
         """
         t_ref_us = int(t_ref_us)
         w0, w1 = self.sequence.dsi_windows.window_at(t_ref_us)
@@ -127,14 +157,18 @@ class WindowDsiBuilder:
         for name, posed in self._cameras.items():
             events = self.sequence.events[name].read(w0, w1)
             counts[name] = len(events)
-            per_camera[name] = accumulate_dsi(events, posed, grid, voting=self.config.voting)
+            out = None if volumes is None else volumes.zeroed(name, grid.shape)
+            per_camera[name] = accumulate_dsi(events, posed, grid, voting=self.config.voting, out=out)
         t_dsi = time.perf_counter() - t_start
         if len(per_camera) == 1:
             fused = per_camera["left"]
         else:
-            volumes = [d.votes for d in per_camera.values()]
-            out = None if keep_cameras else volumes[0]
-            fused = Dsi(fuse(volumes, self.config.fusion, out=out), grid)
+            cameras = [d.votes for d in per_camera.values()]
+            if not keep_cameras:
+                out = cameras[0]
+            else:
+                out = None if volumes is None else volumes.empty("fused", grid.shape)
+            fused = Dsi(fuse(cameras, self.config.fusion, out=out), grid)
         if not keep_cameras:
             per_camera = {}
         t_fusion = time.perf_counter() - t_start - t_dsi

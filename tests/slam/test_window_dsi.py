@@ -9,7 +9,7 @@ from core.errors import ConfigError
 from geometry.trajectory import Trajectory
 from mapping import ArgmaxDepthConfig, argmax_depth, pixel_filter
 from sequences.dsec.sequence import open_dsec_sequence
-from slam.window_dsi import DsiConfig, WindowDsiBuilder
+from slam.window_dsi import DsiConfig, DsiVolumes, WindowDsiBuilder
 
 
 def median_relative_error(builder, seq, t_ref):
@@ -71,3 +71,18 @@ def test_a_build_without_per_camera_dsis_fuses_the_same_volume(seq):
     assert lean.num_events == kept.num_events and lean.fused.votes.max() > 0
     # the kept build's cameras are its own volumes, not overwritten by the fusion
     assert not np.array_equal(kept.per_camera["left"].votes, kept.fused.votes)
+
+
+def test_builds_into_one_volume_set_equal_fresh_builds(seq):
+    builder = WindowDsiBuilder(seq, DsiConfig(num_planes=40))
+    t1, t2 = (int(t) for t in builder.reference_times()[:2])
+    volumes = DsiVolumes()
+    for keep in (True, False):
+        first = builder.build(t1, keep_cameras=keep, volumes=volumes)
+        np.testing.assert_array_equal(first.fused.votes, builder.build(t1).fused.votes)
+        second = builder.build(t2, keep_cameras=keep, volumes=volumes)
+        fresh = builder.build(t2)
+        np.testing.assert_array_equal(second.fused.votes, fresh.fused.votes)  # zeroed, not accumulated
+        for name, dsi in second.per_camera.items():
+            np.testing.assert_array_equal(dsi.votes, fresh.per_camera[name].votes)
+        assert second.fused.votes is first.fused.votes  # the same memory: the first window is gone
