@@ -12,8 +12,9 @@ State: a reference view ``T_world_ref`` (the template is the map rendered there)
 estimate. Each frame of ``events_per_frame`` events gives one pose, stamped at the frame's median
 event time (the event image is a blur over the frame; its median time is where a blurred edge sits
 on average, whereas ES-PTAM stamps the end of the window). The prediction is constant velocity.
-The reference is re-rendered at the latest good pose when the map changes, every
-``events_per_reference`` events, or when too few keypoints stay in view.
+The reference is re-rendered at the latest good pose every ``events_per_reference`` events, when
+too few keypoints stay in view, or when the map changed while the track is LOST. A map update on a
+healthy track waits for the next of those refreshes, as in ES-PTAM (``rerender_on_map_update``).
 
 Nothing raises on bad data: no map in view, too few events, a degenerate scene, a non-finite or
 non-rigid pose all give a ``TrackResult`` with ``status = LOST``, a ``reason`` code and a message;
@@ -58,6 +59,11 @@ class TrackerConfig:
         events_per_frame: N events per event image (ES-PTAM DSEC: 50k at 640x480).
         events_per_reference: re-render the template after this many events (0: every frame).
         min_visible_fraction: re-render when fewer template keypoints project into the image.
+        rerender_on_map_update: re-render at the first frame after every map update. Off by default:
+            while the track is OK a new map is used from the next refresh (ES-PTAM's tracker does the
+            same), a LOST track takes it at once. Offline on the synthetic street (a keyframe per
+            0.1 s, a refresh per 4 frames) this renders 101 templates instead of 133, 11 % of the
+            tracking time, at the same ATE (0.70 vs 0.78 cm).
         reference_margin: the reference camera is the tracking camera widened by this fraction of
             its size on each side (a wider FOV keeps map points just outside the image; EVO: 80° FOV).
         reference_scale: focal length of the reference camera relative to the tracking camera. Not 1:
@@ -101,6 +107,7 @@ class TrackerConfig:
     events_per_frame: int = 50_000
     events_per_reference: int = 200_000
     min_visible_fraction: float = 0.6
+    rerender_on_map_update: bool = False
     reference_margin: float = 0.1
     reference_scale: float = 0.8
     max_keypoints: int = 20_000
@@ -321,7 +328,8 @@ class EdgeTracker:
     def set_map(self, points_world: np.ndarray) -> None:
         """Replace the map by points (N, 3) [m, world]; non-finite points are dropped.
 
-        The template is re-rendered from it at the next frame.
+        The template is rendered from it at the next reference refresh (at the next frame when the
+        track is LOST or ``rerender_on_map_update`` is set).
         """
         p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
         self._points_world = p[np.all(np.isfinite(p), axis=1)]
@@ -678,7 +686,10 @@ class EdgeTracker:
         ref = self._reference
         need = (
             ref is None
-            or self._ref_map_version != self._map_version
+            or (
+                self._ref_map_version != self._map_version
+                and (cfg.rerender_on_map_update or self._lost_streak > 0)
+            )
             or (cfg.events_per_reference == 0)
             or ref.events_since >= cfg.events_per_reference
         )

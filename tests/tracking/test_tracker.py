@@ -28,6 +28,15 @@ def make_tracker(points, T0=None, config=CONFIG, **kw):
     return tr
 
 
+def noise_events(n=CONFIG.events_per_frame, seed=5):
+    """n uniformly random events over the 160x120 image: no scene explains them."""
+    rng = np.random.default_rng(seed)
+    return EventArray(
+        np.arange(n, dtype=np.int64), rng.integers(0, 160, n).astype(np.uint16),
+        rng.integers(0, 120, n).astype(np.uint16), np.ones(n, np.int8), CAMERA.resolution_wh,
+    )  # fmt: skip
+
+
 def assert_finite_lost(result, reason):
     assert result.status is TrackStatus.LOST and result.reason == reason, (result.reason, result.message)
     assert result.message and np.all(np.isfinite(result.T_world_cam))
@@ -83,6 +92,38 @@ def test_stereo_residuals_use_the_right_camera_too(scene):
     assert dt < 0.01 and dr < 0.08  # 0.2 px
 
 
+def test_a_new_map_waits_for_the_next_refresh_unless_the_track_is_lost(scene):
+    moved = scene + np.array([0.05, 0.0, 0.0])  # a visibly different map
+    cfg = TrackerConfig(**{**CONFIG.__dict__, "events_per_reference": 3 * CONFIG.events_per_frame})
+    tr = make_tracker(scene, config=cfg)
+    assert tr.track(events_at(scene, np.eye(4))).ok
+    first = tr.reference
+    tr.set_map(moved)
+    assert tr.track(events_at(scene, np.eye(4))).ok
+    assert tr.reference is first  # healthy: the old template until the refresh (ES-PTAM)
+    tr.track(events_at(scene, np.eye(4)))
+    assert tr.track(events_at(scene, np.eye(4))).ok
+    assert tr.reference is not first  # 3 frames of events: refreshed, from the new map
+    from_new_map = make_tracker(moved, config=cfg)._render(tr.reference.T_world_ref)
+    np.testing.assert_array_equal(tr.reference.templates[-1].M, from_new_map.templates[-1].M)
+    assert not np.array_equal(first.templates[-1].M, from_new_map.templates[-1].M)
+
+    eager = make_tracker(scene, config=TrackerConfig(**{**cfg.__dict__, "rerender_on_map_update": True}))
+    eager.track(events_at(scene, np.eye(4)))
+    before = eager.reference
+    eager.set_map(moved)
+    eager.track(events_at(scene, np.eye(4)))
+    assert eager.reference is not before
+
+    lost = make_tracker(scene, config=cfg)
+    lost.track(events_at(scene, np.eye(4)))
+    old = lost.reference
+    assert_finite_lost(lost.track(noise_events()), "low_correlation")
+    lost.set_map(moved)
+    lost.track(events_at(scene, np.eye(4)))
+    assert lost.reference is not old  # a LOST track takes the new map at once
+
+
 def test_no_map_points_is_lost(scene):
     tr = make_tracker(np.empty((0, 3)))
     assert_finite_lost(tr.track(events_at(scene, np.eye(4))), "no_map_points")
@@ -104,13 +145,7 @@ def test_too_few_events_is_lost(scene):
 
 def test_events_of_another_scene_are_lost(scene):
     tr = make_tracker(scene)
-    rng = np.random.default_rng(5)
-    n = 3000
-    noise = EventArray(
-        np.arange(n, dtype=np.int64), rng.integers(0, 160, n).astype(np.uint16),
-        rng.integers(0, 120, n).astype(np.uint16), np.ones(n, np.int8), CAMERA.resolution_wh,
-    )  # fmt: skip
-    res = tr.track(noise)
+    res = tr.track(noise_events())
     assert_finite_lost(res, "low_correlation")
 
 
