@@ -83,7 +83,8 @@ class OnlineConfig:
             one pixel wide; event edges at full resolution are several, see OfflineTrackingConfig).
         t0_us, t1_us: restrict the range (absolute µs); None = the whole sequence.
         dsi: DSI parameters.
-        tracker: tracker parameters; None takes ``TrackerConfig.for_resolution``.
+        tracker: tracker parameters; None takes ``TrackerConfig.for_resolution`` with
+            ``rerender_on_map_update`` (each new keyframe map is used at once).
         relocalize: (on by default) the tracker's relocaliser (``TrackerConfig.relocalize``, which this
             sets, overriding ``tracker``'s): after a few consecutive LOST frames the tracker searches
             pose hypotheses around its prediction against the current local map
@@ -205,7 +206,9 @@ def run_online(
         raise ConfigError("map_source='derdnet' needs the DERD-Net ensemble (derdnet=...)")
     camera = tracking_camera(sequence)
     rig = sequence.rig
-    tcfg = config.tracker or TrackerConfig.for_resolution(camera.resolution_wh)
+    # Online maps come seldom (one per mapping job) and late (map_latency_windows after their time):
+    # each is rendered at once, not at the next refresh, which costs a render per keyframe only.
+    tcfg = config.tracker or TrackerConfig.for_resolution(camera.resolution_wh, rerender_on_map_update=True)
     tracker = EdgeTracker(
         camera,
         rig.virtual_undistortion("left"),

@@ -11,9 +11,10 @@ alignment: se3
 keyframe-ratio: 0.05
 # Keyframes are built in a mapping thread beside the tracker and enter the map 2 DSI windows (0.2 s of
 # sequence time) after their keyframe time: the same poses on any machine. One ensemble member per
-# keyframe map halves the network time. Over 1-4 s on 2 cores: 10 keyframes, unaligned ATE 5.9 cm /
-# ARE 0.33°, whole loop 3.5-4.0x slower than real time. Sequential mapping with the full ensemble
-# (--no-parallel-mapping --map-latency 0 --map-members 2): 16 keyframes, 5.6 cm / 0.46°, 7.8-8.4x.
+# keyframe map halves the network time. Over 1-4 s on 2 cores (benchmarks/bench_online.py): 10
+# keyframes, unaligned ATE 5.7 cm / ARE 0.33°, whole loop 2.8x slower than real time. Sequential
+# mapping with the full ensemble (--no-parallel-mapping --map-latency 0 --map-members 2): 16
+# keyframes, 5.5 cm / 0.46°, 6.2x.
 map-latency: 2
 parallel-mapping: true
 map-members: 1
