@@ -95,8 +95,8 @@ def fuse_two(
     (u+v)/2; ``rms`` sqrt((u²+v²)/2); ``max``.
 
     ``out`` (optional) receives the result and may be ``u`` or ``v`` itself: writing over an input
-    spares allocating and first touching a volume as large as a DSI (70 ms of a 90 ms fusion at
-    640x480x100 in a busy process).
+    spares allocating and first touching a volume as large as a DSI (at 640x480x100 in a busy
+    process, 0.04 s per fusion instead of 0.11 s).
     """
     if method not in _KERNELS:
         raise InputError(f"fusion method must be one of {sorted(_KERNELS)}, got {method!r}")

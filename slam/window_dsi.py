@@ -77,20 +77,17 @@ class DsiVolumes:
     def __init__(self) -> None:
         self._volumes: dict[str, np.ndarray] = {}
 
-    def zeroed(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
-        """The volume ``name`` of this shape (float32, C-contiguous), all zeros."""
-        volume = self._volumes.get(name)
-        if volume is None or volume.shape != shape:
-            volume = self._volumes[name] = np.zeros(shape, np.float32)
-        else:
-            volume.fill(0.0)
-        return volume
-
     def empty(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
-        """The volume ``name`` of this shape, contents undefined (to be overwritten)."""
+        """The volume ``name`` of this shape (float32, C-contiguous), contents undefined."""
         volume = self._volumes.get(name)
         if volume is None or volume.shape != shape:
             volume = self._volumes[name] = np.empty(shape, np.float32)
+        return volume
+
+    def zeroed(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """The volume ``name`` of this shape, all zeros."""
+        volume = self.empty(name, shape)
+        volume.fill(0.0)
         return volume
 
 

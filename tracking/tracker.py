@@ -62,8 +62,9 @@ class TrackerConfig:
         rerender_on_map_update: re-render at the first frame after every map update. Off by default:
             while the track is OK a new map is used from the next refresh (ES-PTAM's tracker does the
             same), a LOST track takes it at once. Offline on the synthetic street (a keyframe per
-            0.1 s, a refresh per 4 frames) this renders 101 templates instead of 133, 11 % of the
-            tracking time, at the same ATE (0.70 vs 0.78 cm).
+            0.1 s, a refresh per 4 frames) that renders 101 templates instead of 133 and tracks 12 %
+            faster; the ATE is 0.70 instead of 0.78 cm on ground-truth maps, 1.18 instead of 1.06 cm
+            on DERD-Net maps (F_orig: sparser, so a map that is 2-3 frames newer helps more).
         reference_margin: the reference camera is the tracking camera widened by this fraction of
             its size on each side (a wider FOV keeps map points just outside the image; EVO: 80° FOV).
         reference_scale: focal length of the reference camera relative to the tracking camera. Not 1:

@@ -336,6 +336,11 @@ def run(args: argparse.Namespace, observer_factory=None) -> int:
         )
     if args.mode == "online" and args.map_source == "gt":
         raise ConfigError("--mode online maps from tracked poses: use --map-source derdnet or argmax")
+    if args.mode == "reprojection" and args.map_members is not None:
+        raise ConfigError(
+            "--map-members belongs to --mode offline / online: the reprojection run's keyframe maps are "
+            "the depth table's DERD-Net rows, which use the whole ensemble"
+        )
     _keyframe_networks(args)  # a bad member count fails before the run folder exists
     if args.mode == "online":
         OnlineConfig(**_online_schedule(args))  # bad schedules fail before the run folder exists

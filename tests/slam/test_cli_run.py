@@ -190,3 +190,7 @@ def test_a_bad_member_count_fails_before_the_run_folder(small_street_long_root, 
     assert main([*argv, "--out", str(out)]) == 2
     assert "--map-members" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.glob(".bad.partial-*"))
+    reprojection = ["--sequence", str(small_street_long_root), "--map-members", "1", "--out", str(out)]
+    assert main(reprojection) == 2
+    assert "belongs to --mode offline / online" in capsys.readouterr().err
+    assert not out.exists()
