@@ -6,7 +6,7 @@ MC-EMVS. The default is the harmonic mean ``2uv / (u + v + 0.1)``.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Literal
 
 import numba
@@ -19,55 +19,29 @@ FusionMethod = Literal["min", "harmonic", "geometric", "arithmetic", "rms", "max
 HARMONIC_EPS = np.float32(0.1)
 
 
-def _voxelwise(op: Callable[[float, float], float]):
-    """A parallel numba kernel applying ``op`` to every voxel of two equally shaped flat volumes."""
-
-    @numba.njit(parallel=True, nogil=True, cache=False)
-    def kernel(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
-        for i in numba.prange(u.shape[0]):
-            out[i] = op(u[i], v[i])
-
-    return kernel
+# Method codes of the voxel-wise kernel: one cached kernel for all (a closure per method cannot be
+# cached by numba, and compiling one cost 0.5 s at the start of every run).
+_METHODS = {"min": 0, "max": 1, "harmonic": 2, "geometric": 3, "arithmetic": 4, "rms": 5}
 
 
-@numba.njit(inline="always")
-def _min(u, v):
-    return min(u, v)
-
-
-@numba.njit(inline="always")
-def _max(u, v):
-    return max(u, v)
-
-
-@numba.njit(inline="always")
-def _harmonic(u, v):
-    return np.float32(2.0) * u * v / (u + v + HARMONIC_EPS)
-
-
-@numba.njit(inline="always")
-def _geometric(u, v):
-    return np.sqrt(u * v)
-
-
-@numba.njit(inline="always")
-def _arithmetic(u, v):
-    return np.float32(0.5) * (u + v)
-
-
-@numba.njit(inline="always")
-def _rms(u, v):
-    return np.sqrt(np.float32(0.5) * (u * u + v * v))
-
-
-_KERNELS = {
-    "min": _voxelwise(_min),
-    "max": _voxelwise(_max),
-    "harmonic": _voxelwise(_harmonic),
-    "geometric": _voxelwise(_geometric),
-    "arithmetic": _voxelwise(_arithmetic),
-    "rms": _voxelwise(_rms),
-}
+@numba.njit(parallel=True, nogil=True, cache=True)
+def _fuse_kernel(u: np.ndarray, v: np.ndarray, method: int, out: np.ndarray) -> None:
+    """out[i] = fusion ``method`` of u[i] and v[i] over two equally shaped flat float32 volumes."""
+    half = np.float32(0.5)
+    for i in numba.prange(u.shape[0]):
+        a, b = u[i], v[i]
+        if method == 0:
+            out[i] = min(a, b)
+        elif method == 1:
+            out[i] = max(a, b)
+        elif method == 2:
+            out[i] = np.float32(2.0) * a * b / (a + b + HARMONIC_EPS)
+        elif method == 3:
+            out[i] = np.sqrt(a * b)
+        elif method == 4:
+            out[i] = half * (a + b)
+        else:
+            out[i] = np.sqrt(half * (a * a + b * b))
 
 
 def _flat(a: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -98,12 +72,12 @@ def fuse_two(
     spares allocating and first touching a volume as large as a DSI (at 640x480x100 in a busy
     process, 0.04 s per fusion instead of 0.11 s).
     """
-    if method not in _KERNELS:
-        raise InputError(f"fusion method must be one of {sorted(_KERNELS)}, got {method!r}")
+    if method not in _METHODS:
+        raise InputError(f"fusion method must be one of {sorted(_METHODS)}, got {method!r}")
     shape = u.shape
     flat_u, flat_v = _flat(u, "u", shape), _flat(v, "v", shape)
     out = _output(out, shape)
-    _KERNELS[method](flat_u, flat_v, out.reshape(-1))
+    _fuse_kernel(flat_u, flat_v, _METHODS[method], out.reshape(-1))
     return out
 
 
