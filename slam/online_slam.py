@@ -141,8 +141,12 @@ class OnlineResult(TrackingCounts):
         tracking_s, mapping_s: wall-clock seconds in the tracker and in building keyframes (the
             mapping thread's own time when mapping runs in parallel).
         duration_s: the tracked span [s].
-        wall_s: wall-clock seconds of the whole loop (bootstrap, tracking, mapping, waits).
+        wall_s: wall-clock seconds of the loop over the tracked span (tracking, mapping, waits), from
+            the end of the bootstrap: the rate at which the loop runs through the sequence.
         mapping_wait_s: seconds the tracker waited for a late keyframe (parallel mapping).
+        bootstrap_s: wall-clock seconds of the bootstrap (the first keyframe on GT poses, before
+            tracking starts; in a fresh process it also pays the one-off start-up of numba's threads
+            and the first network call).
         relocalizations: recoveries by the tracker's relocaliser.
         gt_restarts: always 0 (online runs never restart from ground truth; the field matches
             ``OfflineTrackingResult``).
@@ -163,10 +167,11 @@ class OnlineResult(TrackingCounts):
     relocalize_s: float = 0.0
     wall_s: float = 0.0
     mapping_wait_s: float = 0.0
+    bootstrap_s: float = 0.0
 
     @property
     def loop_realtime_factor(self) -> float:
-        """Whole-loop wall-clock time / sequence time."""
+        """Wall-clock time of the loop after the bootstrap / tracked sequence time."""
         return self.wall_s / self.duration_s if self.duration_s > 0 else float("inf")
 
 
@@ -231,7 +236,7 @@ def run_online(
         )
 
     # Bootstrap: the first window's DSI on GT poses, the tracker at the GT pose there.
-    loop_start = start = time.perf_counter()
+    start = time.perf_counter()
     t_first = int(candidates[0])
     volumes = DsiVolumes()  # one keyframe at a time, done with before the next one starts
     first_dsi = gt_builder.build(t_first, keep_cameras=False, volumes=volumes).fused
@@ -257,6 +262,8 @@ def run_online(
     previous = t_first
     pending: _PendingKeyframe | None = None
     map_coverage = local_map.coverage(first.depth.T_world_rv, camera)  # from the last keyframe's pose
+    loop_start = time.perf_counter()
+    bootstrap_s = loop_start - start
 
     def build_keyframe(tracked: Trajectory, t_key: int) -> tuple[Dsi, SemiDenseDepth, float]:
         begin = time.perf_counter()
@@ -341,5 +348,5 @@ def run_online(
         results, keyframes, errors, errors_unaligned, tracking_s, mapping_s, (previous - t_first) * 1e-6,
         relocalizations=tracker.relocalizations, relocalize_attempts=tracker.relocalize_attempts,
         relocalize_s=tracker.relocalize_time_s, wall_s=time.perf_counter() - loop_start,
-        mapping_wait_s=mapping_wait_s,
+        mapping_wait_s=mapping_wait_s, bootstrap_s=bootstrap_s,
     )  # fmt: skip

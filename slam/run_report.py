@@ -137,7 +137,8 @@ def tracking_report(
         tracking: {ate_rmse_m, are_rmse_deg, alignment, scale, num_pairs, ate_m, are_deg, T_gt_est,
                    alignment_conditioning, unaligned: {ate_rmse_m, are_rmse_deg},
                    frames, lost, relocalizations, relocalize_attempts, relocalize_s, realtime_factor,
-                   tracking_s, mapping_s[, online: keyframes, loop_realtime_factor, mapping_wait_s]}
+                   tracking_s, mapping_s[, online: keyframes, loop_realtime_factor, mapping_wait_s,
+                   bootstrap_s]}
         timing_s: {total, tracking, mapping}
 
     The run starts at the GT pose, so the unaligned errors are meaningful too; on a nearly straight
@@ -161,9 +162,11 @@ def tracking_markdown(report: dict) -> str:
     text = f"{title}\n\n{_errors_text(t)}"
     if "frames" in t:
         text += f" {t['lost']} of {t['frames']} frames LOST; real-time factor {t['realtime_factor']:.2f}"
-        text += (
-            f" (tracking), {t['loop_realtime_factor']:.2f} (whole loop, {t['keyframes']} keyframes)."
-            if "loop_realtime_factor" in t
-            else " (tracking)."
-        )
+        if "loop_realtime_factor" in t:
+            # runs made before bootstrap_s was reported have none
+            bootstrap = f", after a {t['bootstrap_s']:.1f} s bootstrap" if "bootstrap_s" in t else ""
+            loop = t["loop_realtime_factor"]
+            text += f" (tracking), {loop:.2f} (whole loop, {t['keyframes']} keyframes{bootstrap})."
+        else:
+            text += " (tracking)."
     return text + "\n\n![trajectory](trajectory_top_view.png)\n\n![errors](trajectory_errors.png)\n"

@@ -270,6 +270,7 @@ def _tracking_summary(tracking: OfflineTrackingResult | OnlineResult | None) -> 
             "keyframes": len(tracking.keyframe_times_us),
             "loop_realtime_factor": tracking.loop_realtime_factor,
             "mapping_wait_s": tracking.mapping_wait_s,
+            "bootstrap_s": tracking.bootstrap_s,
         }
     return {
         **extra,

@@ -175,7 +175,11 @@ def test_online_parallel_mapping_flags(small_street_long_root, tmp_path, capsys)
     out = tmp_path / "parallel"
     assert main([*base, "--parallel-mapping", "--map-latency", "1", "--out", str(out)]) == 0
     t = json.loads((out / "report.json").read_text())["tracking"]
-    assert t["loop_realtime_factor"] >= t["realtime_factor"] > 0 and t["mapping_wait_s"] >= 0
+    assert (
+        t["loop_realtime_factor"] >= t["realtime_factor"] > 0
+        and t["mapping_wait_s"] >= 0
+        and t["bootstrap_s"] > 0
+    )
     assert "(whole loop," in (out / "report.md").read_text()
     config = (out / "config.yaml").read_text()
     assert "parallel-mapping: true" in config and "keyframe-ratio: 0.1" in config

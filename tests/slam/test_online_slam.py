@@ -85,7 +85,11 @@ def test_parallel_mapping_gives_the_sequential_poses_and_enters_maps_at_the_late
             if seen == len(run.results):
                 continue  # made in the last windows: it enters after the loop, no lag to check
             assert lag[0] <= run.results[seen - 1].t_us - t_key <= lag[1], (t_key, run.results[seen - 1].t_us)
-    assert b.wall_s > 0 and b.loop_realtime_factor == pytest.approx(b.wall_s / b.duration_s)
+    assert (
+        b.wall_s > 0
+        and b.bootstrap_s > 0
+        and b.loop_realtime_factor == pytest.approx(b.wall_s / b.duration_s)
+    )
 
 
 @pytest.mark.parametrize(
