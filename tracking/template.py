@@ -181,23 +181,55 @@ def _candidates(M, min_template, border, u, v, grad):
     return k
 
 
-def keypoint_jacobians(points: np.ndarray, grad: np.ndarray, camera: PinholeCamera) -> np.ndarray:
-    """IC Jacobians (K, 6) of keypoints with 3D points (K, 3) [m] and template gradients (K, 2) [1/px]."""
-    X, Y, Z = points[:, 0], points[:, 1], points[:, 2]
+@numba.njit(nogil=True, cache=True, inline="always")
+def _jacobian_row(X, Y, Z, gx_px, gy_px, fx, fy, out) -> None:
+    """The IC Jacobian (6,) of one keypoint at P = (X, Y, Z) with template gradient (gx, gy) [1/px]."""
     iz = 1.0 / Z
-    gx = grad[:, 0] * camera.fx
-    gy = grad[:, 1] * camera.fy
-    # a = ∇M · dπ/dP (K, 3)
+    gx = gx_px * fx
+    gy = gy_px * fy
+    # a = ∇M · dπ/dP
     a0 = gx * iz
     a1 = gy * iz
     a2 = -(gx * X + gy * Y) * iz * iz
-    J = np.empty((len(points), 6))
-    J[:, 0], J[:, 1], J[:, 2] = a0, a1, a2
+    out[0], out[1], out[2] = a0, a1, a2
     # a · (-[P]×) = (P × a)ᵀ... written out: -[P]× φ = φ × P, so a·(φ × P) = φ·(P × a)
-    J[:, 3] = Y * a2 - Z * a1
-    J[:, 4] = Z * a0 - X * a2
-    J[:, 5] = X * a1 - Y * a0
+    out[3] = Y * a2 - Z * a1
+    out[4] = Z * a0 - X * a2
+    out[5] = X * a1 - Y * a0
+
+
+@numba.njit(nogil=True, cache=True)
+def _jacobians(points, grad, fx, fy, out) -> None:
+    for i in range(points.shape[0]):
+        _jacobian_row(points[i, 0], points[i, 1], points[i, 2], grad[i, 0], grad[i, 1], fx, fy, out[i])
+
+
+def keypoint_jacobians(points: np.ndarray, grad: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    """IC Jacobians (K, 6) of keypoints with 3D points (K, 3) [m] and template gradients (K, 2) [1/px]."""
+    J = np.empty((len(points), 6))
+    _jacobians(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(grad, np.float64),
+               camera.fx, camera.fy, J)  # fmt: skip
     return J
+
+
+@numba.njit(nogil=True, cache=True)
+def _keypoint_rows(u, v, depth, grad, M, fx, fy, cx, cy, pixels, points, values, jacobians) -> int:
+    """Keypoints with a finite depth, packed: pixels, 3D points (Z = depth along the pixel ray), template
+    values and IC Jacobians (as ``camera.backproject`` and :func:`keypoint_jacobians`). Returns the count."""
+    k = 0
+    for i in range(u.shape[0]):
+        z = np.float64(depth[i])
+        if not np.isfinite(z):
+            continue
+        uf, vf = np.float64(u[i]), np.float64(v[i])
+        X = (uf - cx) / fx * z
+        Y = (vf - cy) / fy * z
+        pixels[k, 0], pixels[k, 1] = uf, vf
+        points[k, 0], points[k, 1], points[k, 2] = X, Y, z
+        values[k] = M[v[i], u[i]]
+        _jacobian_row(X, Y, z, grad[i, 0], grad[i, 1], fx, fy, jacobians[k])
+        k += 1
+    return k
 
 
 def build_template(
@@ -235,12 +267,11 @@ def build_template(
     # within 1 px of a z-buffer pixel; the nearest one is then within √2 of that radius.
     radius = int(np.ceil(np.sqrt(2.0) * (np.ceil(3.0 * sigma_px) + 1))) + 1
     depth = nearest_depth(zbuf, u, v, radius)
-    found = np.isfinite(depth)
-    u, v, grad, depth = u[found], v[found], grad[found], depth[found]
-    pixels = np.stack([u, v], axis=1).astype(np.float64)
-    points = camera.backproject(pixels, depth)
-    J = keypoint_jacobians(points, grad, camera)
-    return Template(float(sigma_px), M, points, M[v, u].astype(np.float64), J, pixels)
+    n = len(u)
+    pixels, points, values, J = np.empty((n, 2)), np.empty((n, 3)), np.empty(n), np.empty((n, 6))
+    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
+    k = _keypoint_rows(u, v, depth, grad, M, fx, fy, cx, cy, pixels, points, values, J)
+    return Template(float(sigma_px), M, points[:k], values[:k], J[:k], pixels[:k])
 
 
 def points_in_reference(points_world: np.ndarray, T_world_ref: np.ndarray) -> np.ndarray:
