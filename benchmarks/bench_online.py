@@ -2,8 +2,8 @@
 
 Runs :func:`slam.online_slam.run_online` on ``synthetic_street`` (640x480, DERD-Net keyframe maps
 from tracked poses, the shipped stereo ensemble) over ``--time-range`` (default 1-4 s on the sequence
-clock, as ``slam-run --time-range``), in one process,
-each schedule ``--repeats`` times, interleaved (the cores may be shared), medians reported:
+clock, as ``slam-run --time-range``), in one process, each schedule ``--repeats`` times, interleaved
+(the cores may be shared), medians reported:
 
 * ``sequential``: the tracker waits for every keyframe, both ensemble members map it (the naive
   reference: ``map_latency_windows=0``);
@@ -11,10 +11,10 @@ each schedule ``--repeats`` times, interleaved (the cores may be shared), median
   mapping thread, entering the map 2 DSI windows after their time, one ensemble member;
 * ``parallel_ensemble``: the same schedule with both members.
 
-For each: the whole loop's real-time factor (wall time / sequence time, the issue's target is 3), the
-tracker's own (target 1; it is also the floor the loop cannot beat), keyframes, mapping seconds per
-keyframe, seconds the tracker waited for a late map, and the unaligned ATE / ARE (the run starts at
-the GT pose). The last line is one JSON object.
+For each: the whole loop's real-time factor (its wall time after the GT bootstrap / the tracked
+sequence time; the target is 3), the tracker's own (target 1, and the floor of the loop's), the
+bootstrap seconds, keyframes, mapping seconds per keyframe, seconds the tracker waited for a late
+map, and the unaligned ATE / ARE (the run starts at the GT pose). The last line is one JSON object.
 
 Usage: python benchmarks/bench_online.py [--time-range 1 4] [--repeats 3] [--threads 2]
 """
@@ -48,6 +48,7 @@ def figures(result: OnlineResult) -> dict[str, float]:
         "keyframes": keyframes,
         "mapping_s_per_keyframe": result.mapping_s / keyframes,
         "mapping_wait_s": result.mapping_wait_s,
+        "bootstrap_s": result.bootstrap_s,
         "lost": result.num_lost,
         "ate_unaligned_m": raw.ate_m.rmse if raw is not None else float("nan"),
         "are_unaligned_deg": raw.are_deg.rmse if raw is not None else float("nan"),
@@ -74,6 +75,7 @@ def main() -> None:
         loops = " ".join(f"{r['loop_rtf']:.2f}" for r in runs[name])
         print(
             f"{name:18s} loop RTF {m['loop_rtf']:.2f} (runs {loops}), tracking RTF {m['tracking_rtf']:.2f}, "
+            f"bootstrap {m['bootstrap_s']:.1f} s, "
             f"{m['keyframes']:.0f} keyframes at {m['mapping_s_per_keyframe']:.2f} s, waited "
             f"{m['mapping_wait_s']:.1f} s, {m['lost']:.0f} LOST, ATE {100 * m['ate_unaligned_m']:.1f} cm / "
             f"ARE {m['are_unaligned_deg']:.2f}° (unaligned)"
