@@ -72,8 +72,13 @@ class TrackerConfig:
             pose equals the reference, where bilinear interpolation does not smooth; that lowers the
             cost there and biases the estimate towards the reference pose (EVO's 80° virtual camera
             avoids it by accident).
-        max_keypoints: keypoints kept per full-resolution stage (a fixed-seed random subset); a stage at
-            pyramid level l keeps a 4^-l share (its event image has 4^l times fewer pixels), at least 5000.
+        max_keypoints: keypoints of the finest stage (a fixed-seed random subset). A stage at pyramid
+            level l keeps a 4^-l share (its event image has 4^l times fewer pixels), and every stage
+            before the finest at most a 4^-1 share even at full resolution (it only has to bring the
+            pose into the finest stage's basin); at least 5000 (max_keypoints if fewer). At 640x480
+            the σ = 1.5 px stage keeps 5000 instead of 20000: offline on the synthetic street that
+            is ~30 % fewer keypoint evaluations per frame for an ATE 1.6 % (DERD-Net maps) to 4 %
+            (ground-truth maps) higher.
         min_template: keypoint threshold on M.
         align: the alignment (stages, robust loss, LM).
         constant_velocity: predict with the last velocity (else zero velocity, as EVO).
@@ -540,10 +545,7 @@ class EdgeTracker:
         n_screen = len(rc.screen_stages)
         caps = (
             *(min(cfg.max_keypoints, rc.screen_keypoints) for _ in rc.screen_stages),
-            *(
-                max(cfg.max_keypoints >> (2 * st.level), min(cfg.max_keypoints, 5000))
-                for st in cfg.align.stages
-            ),
+            *self._stage_keypoints(cfg.align.stages),
         )
         T_good = self._history[-1][1]
         centres = [("prediction", T_pred, rc.max_hypotheses)]
@@ -714,6 +716,15 @@ class EdgeTracker:
             self._ref_map_version = self._map_version
         return bool(need)
 
+    def _stage_keypoints(self, stages: tuple[Stage, ...]) -> tuple[int, ...]:
+        """Keypoints per alignment stage: the share of ``config.max_keypoints`` of the stage's pyramid
+        level, at most that of level 1 before the finest stage, at least 5000 (see TrackerConfig)."""
+        total, finest = self.config.max_keypoints, len(stages) - 1
+        return tuple(
+            max(total >> (2 * max(st.level, int(i < finest))), min(total, 5000))
+            for i, st in enumerate(stages)
+        )
+
     def _render(
         self,
         T_world_ref: np.ndarray,
@@ -723,14 +734,12 @@ class EdgeTracker:
     ) -> Reference:
         """The map rendered at ``T_world_ref`` into ``camera`` (the reference camera), one template per
         stage (default: the alignment's stages), with ``max_keypoints`` per stage (default: the share of
-        ``config.max_keypoints`` of its level)."""
+        ``config.max_keypoints`` of its level, at most that of level 1 before the finest stage)."""
         cfg = self.config
         camera = camera or self.ref_camera
         stages = cfg.align.stages if stages is None else stages
         if max_keypoints is None:
-            max_keypoints = tuple(
-                max(cfg.max_keypoints >> (2 * st.level), min(cfg.max_keypoints, 5000)) for st in stages
-            )
+            max_keypoints = self._stage_keypoints(stages)
         p_ref = points_in_reference(self._points_world, T_world_ref)
         occ, zbuf, _ = render_occupancy(p_ref, camera)
         templates = [

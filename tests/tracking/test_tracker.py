@@ -7,6 +7,7 @@ from tracking_testlib import CAMERA, events_at, identity_table
 
 from events import EventArray
 from geometry.se3 import exp_se3, inverse, log_se3, make_pose
+from tracking.align import Stage
 from tracking.tracker import EdgeTracker, TrackerConfig, TrackStatus
 
 # No reference margin here: keypoints outside the 160x120 view count with E = 0 and would pull the
@@ -192,3 +193,15 @@ def test_a_large_correction_from_the_prediction_is_flagged_diverged(scene):
     loose = make_tracker(scene, config=TrackerConfig(**{**CONFIG.__dict__, "max_jump_deg": 10.0}))
     res = loose.track(events_at(scene, T_true))
     assert res.ok and error(res.T_world_cam, T_true)[1] < 0.1
+
+
+@pytest.mark.parametrize(
+    ("max_keypoints", "expected"),
+    [(20_000, (5000, 5000, 20_000)), (80_000, (20_000, 20_000, 80_000)), (2000, (2000, 2000, 2000))],
+)
+def test_stages_before_the_finest_keep_a_level_one_share_of_the_keypoints(max_keypoints, expected):
+    tr = EdgeTracker(CAMERA, identity_table(CAMERA), TrackerConfig(max_keypoints=max_keypoints))
+    stages = (Stage(1, 3.0, 25), Stage(0, 1.5, 25), Stage(0, 1.0, 15))
+    assert tr._stage_keypoints(stages) == expected
+    assert tr._stage_keypoints(stages[1:]) == expected[1:]  # full resolution, not the finest: a share
+    assert tr._stage_keypoints((Stage(0, 1.0, 15),)) == expected[-1:]
