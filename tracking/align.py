@@ -301,7 +301,7 @@ def _evaluate(
 
 @numba.njit(nogil=True, cache=True)
 def _evaluate_views(
-    points, M, J, images, T_view_cur, T_cr, cam, robust, k, gate, inlier_thr, skip_outside, H, g, stats
+    T_cr, points, M, J, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside, H, g, stats
 ):
     """:func:`_evaluate` over the views (V, h, w) at ``T_cr`` (views at ``T_view_cur[v] @ T_cr``); H, g
     and stats are overwritten. Returns (mean robust cost, correlation of M and E)."""
@@ -390,7 +390,7 @@ def _lm_stage(
     T_prior_inv = inverse_fast(T_prior)
     T = T_init.copy()
     cost, corr = _evaluate_views(
-        points, M, J, images, T_view_cur, T, cam, robust, k, gate, inlier_thr, skip_outside, H, g, stats
+        T, points, M, J, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside, H, g, stats
     )
     d = np.zeros(6)
     total = cost * n_res + _prior_cost(T, T_prior_inv, Lam, use_prior, d)
@@ -412,7 +412,7 @@ def _lm_stage(
             return T, cost, initial_cost, corr, iterations, converged, False
         T_new = _matmul4(T, exp_se3_fast(-delta))
         cost_new, corr_new = _evaluate_views(
-            points, M, J, images, T_view_cur, T_new, cam, robust, k, gate, inlier_thr, skip_outside,
+            T_new, points, M, J, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside,
             H_new, g_new, stats_new,
         )  # fmt: skip
         total_new = cost_new * n_res + _prior_cost(T_new, T_prior_inv, Lam, use_prior, d_new)
@@ -472,10 +472,9 @@ class _Problem:
         )  # fmt: skip
 
     def evaluate(self, T_cr: np.ndarray) -> _Eval:
-        points, M, J, images, T_view_cur, cam, *rest = self._kernel_args()
         H, g, stats = np.zeros((6, 6)), np.zeros(6), np.zeros(8)
         T = np.ascontiguousarray(T_cr, np.float64)
-        cost, corr = _evaluate_views(points, M, J, images, T_view_cur, T, cam, *rest, H, g, stats)
+        cost, corr = _evaluate_views(T, *self._kernel_args(), H, g, stats)
         return _Eval(cost, H, g, int(stats[1]), int(stats[2]), stats[3], stats[4], float(corr))
 
     def empty_cost(self) -> float:
