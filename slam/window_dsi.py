@@ -162,10 +162,10 @@ class WindowDsiBuilder:
         else:
             cameras = [d.votes for d in per_camera.values()]
             if not keep_cameras:
-                out = cameras[0]
+                fused_out = cameras[0]
             else:
-                out = None if volumes is None else volumes.empty("fused", grid.shape)
-            fused = Dsi(fuse(cameras, self.config.fusion, out=out), grid)
+                fused_out = None if volumes is None else volumes.empty("fused", grid.shape)
+            fused = Dsi(fuse(cameras, self.config.fusion, out=fused_out), grid)
         if not keep_cameras:
             per_camera = {}
         t_fusion = time.perf_counter() - t_start - t_dsi
