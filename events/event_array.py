@@ -1,16 +1,37 @@
 """The validated event container (struct of arrays).
 
 An :class:`EventArray` holds time-sorted events of one camera. Arrays are read-only; slicing returns
-views, never copies, and never mutates the input.
+views, never copies, and never mutates the input. Validation is one compiled pass over the events
+(sorted times, pixels inside the sensor, polarities ±1); slices and :meth:`EventArray.concatenate`
+of validated arrays skip it, because what they hold is valid by construction.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from core.errors import InputError
+
+_VALID, _UNSORTED, _OUTSIDE, _POLARITY = 0, 1, 2, 3
+
+
+@numba.njit(nogil=True, cache=True)
+def _first_invalid(t, x, y, p, w, h):
+    """(what, index) of the first invalid event: what is one of _UNSORTED, _OUTSIDE, _POLARITY, or
+    _VALID with index -1. One pass instead of NumPy's temporary per check (a tracker frame's events
+    are validated at every read)."""
+    for i in range(t.shape[0]):
+        if i > 0 and t[i] < t[i - 1]:
+            return _UNSORTED, i
+        if x[i] >= w or y[i] >= h:
+            return _OUTSIDE, i
+        if p[i] != 1 and p[i] != -1:
+            return _POLARITY, i
+    return _VALID, -1
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -51,21 +72,18 @@ class EventArray:
         x = self._as(self.x, np.uint16, "x")
         y = self._as(self.y, np.uint16, "y")
         p = self._as(self.p, np.int8, "p")
-        if n > 1:
-            dt = np.diff(t)
-            if np.any(dt < 0):
-                i = int(np.argmax(dt < 0)) + 1
-                raise InputError(
-                    f"event timestamps must be sorted: t_us[{i}] = {t[i]} < t_us[{i - 1}] = {t[i - 1]}; "
-                    "sort the events by time (stable sort) before building an EventArray"
-                )
-        if n and (int(x.max()) >= w or int(y.max()) >= h):
-            i = int(np.argmax((x >= w) | (y >= h)))
+        what, i = _first_invalid(t, x, y, p, w, h) if n else (_VALID, -1)
+        if what == _UNSORTED:
+            raise InputError(
+                f"event timestamps must be sorted: t_us[{i}] = {t[i]} < t_us[{i - 1}] = {t[i - 1]}; "
+                "sort the events by time (stable sort) before building an EventArray"
+            )
+        if what == _OUTSIDE:
             raise InputError(
                 f"event {i} at (x={x[i]}, y={y[i]}) lies outside the {w}x{h} sensor; "
                 "check the sensor resolution or drop out-of-sensor events"
             )
-        if n and not np.all((p == 1) | (p == -1)):
+        if what == _POLARITY:
             raise InputError("event polarity must be +1 or -1; use EventArray.from_raw() for 0/1 polarities")
         object.__setattr__(self, "t_us", _readonly(t))
         object.__setattr__(self, "x", _readonly(x))
@@ -86,6 +104,37 @@ class EventArray:
         if a.size and (a.min() < info.min or a.max() > info.max or np.any(a != np.round(a))):
             raise InputError(f"event array {name} has values that do not fit {np.dtype(dtype).name}")
         return a.astype(dtype)
+
+    @classmethod
+    def _valid(cls, t_us, x, y, p, sensor_wh: tuple[int, int]) -> EventArray:
+        """Wrap arrays known to be valid (typed, sorted, inside the sensor) without checking them."""
+        out = object.__new__(cls)
+        for name, a in (("t_us", t_us), ("x", x), ("y", y), ("p", p)):
+            object.__setattr__(out, name, _readonly(a))
+        object.__setattr__(out, "sensor_wh", sensor_wh)
+        return out
+
+    @classmethod
+    def concatenate(cls, chunks: list[EventArray]) -> EventArray:
+        """Consecutive event arrays of one sensor joined in time order (a copy; the chunk itself when
+        there is one). Each chunk is valid, so only the joins are checked."""
+        if not chunks:
+            raise InputError("EventArray.concatenate needs at least one event array")
+        if len(chunks) == 1:
+            return chunks[0]
+        wh = chunks[0].sensor_wh
+        if any(c.sensor_wh != wh for c in chunks):
+            raise InputError(f"cannot join events of different sensors: {[c.sensor_wh for c in chunks]}")
+        full = [c for c in chunks if len(c)]
+        for a, b in itertools.pairwise(full):
+            if b.t_us[0] < a.t_us[-1]:
+                raise InputError(
+                    f"event arrays to join overlap in time: one ends at {a.t_us[-1]} µs, the next starts "
+                    f"at {b.t_us[0]} µs; join them in time order"
+                )
+        return cls._valid(
+            *(np.concatenate([getattr(c, name) for c in chunks]) for name in ("t_us", "x", "y", "p")), wh
+        )
 
     @classmethod
     def from_raw(cls, t_us, x, y, p, sensor_wh: tuple[int, int]) -> EventArray:
@@ -123,7 +172,7 @@ class EventArray:
     def slice_count(self, start: int, stop: int) -> EventArray:
         """Events with index in [start, stop) (a view)."""
         sl = slice(start, stop)
-        return EventArray(self.t_us[sl], self.x[sl], self.y[sl], self.p[sl], self.sensor_wh)
+        return EventArray._valid(self.t_us[sl], self.x[sl], self.y[sl], self.p[sl], self.sensor_wh)
 
     def slice_time(self, t0_us: int, t1_us: int) -> EventArray:
         """Events with t0_us <= t_us < t1_us (a view)."""

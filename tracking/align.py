@@ -17,7 +17,8 @@ and a step is accepted only if the robust cost drops. Iterations stop on a small
 (‖δ_φ‖ < step_tol_rad and ‖δ_ρ‖ < step_tol_rel · median depth), a small relative cost decrease, a
 small rejected step (``rejected_step_tol_*``), or ``max_iterations``. A stage's whole LM loop is one
 compiled (numba) call: per iteration, the Python around a 0.2-0.5 ms evaluation had cost a third as
-much again.
+much again. A trial step first costs only the residuals and weights; Σ w JᵀJ and Σ w Jᵀ r are summed
+from them once the step is kept (a quarter of an evaluation that a rejected step does not pay).
 """
 
 from __future__ import annotations
@@ -199,15 +200,14 @@ def sample_warped(
 _ROBUST_CODE = {"none": 0, "huber": 1, "tukey": 2}
 
 
-@numba.njit(nogil=True, cache=True)
-def _evaluate_range(
-    i0, i1, points, M, J, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr, skip_outside, H, g, stats
+@numba.njit(nogil=True, cache=True, fastmath=True)  # 18 % faster (one reciprocal of Z), ~1e-16 apart
+def _residuals(
+    points, M, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr, skip_outside, r, w, stats
 ):
-    """Keypoints i0..i1: warp, sample, residual, robust loss and weight; add to H (upper), g, stats.
-
-    stats = [Σρ, #inside, #inliers, Σ M·E, Σ M², Σ M, Σ E, Σ E²].
-    """
-    h, w = image.shape
+    """Warp, sample, residual, robust loss and weight of every keypoint in one view: writes r (K,) and
+    w (K,) (0 for skipped keypoints) and adds to stats = [Σρ, #inside, #inliers, Σ M·E, Σ M², Σ M, Σ E,
+    Σ E²]. The Gauss-Newton sums come from :func:`_accumulate`, only for poses the LM keeps."""
+    h, wd = image.shape
     rho_gate = 0.0
     if robust == 0:
         rho_gate = 0.5 * gate * gate
@@ -218,7 +218,7 @@ def _evaluate_range(
         if gate < k:
             q = 1.0 - (gate / k) ** 2
             rho_gate = k * k / 6.0 * (1.0 - q * q * q)
-    for i in range(i0, i1):
+    for i in range(points.shape[0]):
         X = R[0, 0] * points[i, 0] + R[0, 1] * points[i, 1] + R[0, 2] * points[i, 2] + t[0]
         Y = R[1, 0] * points[i, 0] + R[1, 1] * points[i, 1] + R[1, 2] * points[i, 2] + t[1]
         Z = R[2, 0] * points[i, 0] + R[2, 1] * points[i, 1] + R[2, 2] * points[i, 2] + t[2]
@@ -227,11 +227,11 @@ def _evaluate_range(
         if Z > 1e-6:
             u = fx * X / Z + cx
             v = fy * Y / Z + cy
-            if u >= 0.0 and v >= 0.0 and u <= w - 1 and v <= h - 1:
+            if u >= 0.0 and v >= 0.0 and u <= wd - 1 and v <= h - 1:
                 inside = True
-                x0 = min(int(np.floor(u)), max(w - 2, 0))
+                x0 = min(int(np.floor(u)), max(wd - 2, 0))
                 y0 = min(int(np.floor(v)), max(h - 2, 0))
-                x1 = min(x0 + 1, w - 1)
+                x1 = min(x0 + 1, wd - 1)
                 y1 = min(y0 + 1, h - 1)
                 ax = u - x0
                 ay = v - y0
@@ -239,30 +239,34 @@ def _evaluate_range(
                     (1.0 - ax) * image[y1, x0] + ax * image[y1, x1]
                 )
         if not inside and skip_outside:
+            r[i] = 0.0
+            w[i] = 0.0
             continue  # outside the view: no information (zero-filling would pull keypoints inwards)
-        r = e - M[i]
-        a = abs(r)
-        if r >= gate:
+        res = e - M[i]
+        a = abs(res)
+        if res >= gate:
             rho = rho_gate
             wt = 0.0
         elif robust == 0:
-            rho = 0.5 * r * r
+            rho = 0.5 * res * res
             wt = 1.0
         elif robust == 1:
             if a <= k:
-                rho = 0.5 * r * r
+                rho = 0.5 * res * res
                 wt = 1.0
             else:
                 rho = k * (a - 0.5 * k)
                 wt = k / a
         else:
             if a <= k:
-                q = 1.0 - (r / k) ** 2
+                q = 1.0 - (res / k) ** 2
                 rho = k * k / 6.0 * (1.0 - q * q * q)
                 wt = q * q
             else:
                 rho = k * k / 6.0
                 wt = 0.0
+        r[i] = res
+        w[i] = wt
         stats[0] += rho
         if inside:
             stats[1] += 1.0
@@ -273,46 +277,40 @@ def _evaluate_range(
         stats[5] += M[i]
         stats[6] += e
         stats[7] += e * e
-        if wt > 0.0:
-            for p in range(6):
-                jw = J[i, p] * wt
-                g[p] += jw * r
-                for q2 in range(p, 6):
-                    H[p, q2] += jw * J[i, q2]
 
 
 @numba.njit(nogil=True, cache=True)
-def _evaluate(
-    points, M, J, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr, skip_outside, H, g, stats
-):
-    """All keypoints; adds to H (6, 6), g (6,) and stats (8,) (views share them).
-
-    Serial on purpose: a prange version gained 15 % alone but thrashed against OpenCV's threads
-    inside the tracker (6x slower frames) on the 2 shared cores this was tuned on.
-    """
-    _evaluate_range(
-        0, points.shape[0], points, M, J, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr,
-        skip_outside, H, g, stats,
-    )  # fmt: skip
+def _accumulate(J, r, w, H, g):
+    """H = Σ w J Jᵀ (6, 6) and g = Σ w r J (6,) over the views' residuals r, w (V, K) with the keypoint
+    Jacobians J (K, 6) (IC-LK: the same for every view); overwrites H and g."""
+    H[:] = 0.0
+    g[:] = 0.0
+    for view in range(r.shape[0]):
+        for i in range(r.shape[1]):
+            wt = w[view, i]
+            if wt > 0.0:
+                for p in range(6):
+                    jw = J[i, p] * wt
+                    g[p] += jw * r[view, i]
+                    for q2 in range(p, 6):
+                        H[p, q2] += jw * J[i, q2]
     for p in range(6):
         for q2 in range(p):
             H[p, q2] = H[q2, p]
 
 
 @numba.njit(nogil=True, cache=True)
-def _evaluate_views(
-    T_cr, points, M, J, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside, H, g, stats
+def _cost_views(
+    T_cr, points, M, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside, r, w, stats
 ):
-    """:func:`_evaluate` over the views (V, h, w) at ``T_cr`` (views at ``T_view_cur[v] @ T_cr``); H, g
-    and stats are overwritten. Returns (mean robust cost, correlation of M and E)."""
-    H[:] = 0.0
-    g[:] = 0.0
+    """:func:`_residuals` over the views (V, h, w) at ``T_cr`` (views at ``T_view_cur[v] @ T_cr``) into
+    r, w (V, K); stats is overwritten. Returns (mean robust cost, correlation of M and E)."""
     stats[:] = 0.0
     for view in range(images.shape[0]):
         T = _matmul4(T_view_cur[view], T_cr)
-        _evaluate(
-            points, M, J, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), cam[0], cam[1],
-            cam[2], cam[3], images[view], robust, k, gate, inlier_thr, skip_outside, H, g, stats,
+        _residuals(
+            points, M, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), cam[0], cam[1],
+            cam[2], cam[3], images[view], robust, k, gate, inlier_thr, skip_outside, r[view], w[view], stats,
         )  # fmt: skip
     n = max(stats[1], 1.0) if skip_outside else max(points.shape[0] * images.shape[0], 1)
     m_mean, e_mean = stats[5] / n, stats[6] / n
@@ -389,13 +387,16 @@ def _lm_stage(
     n_res = points.shape[0] * images.shape[0]
     T_prior_inv = inverse_fast(T_prior)
     T = T_init.copy()
-    cost, corr = _evaluate_views(
-        T, points, M, J, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside, H, g, stats
+    shape = (images.shape[0], points.shape[0])
+    r, w, r_new, w_new = np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape)
+    cost, corr = _cost_views(
+        T, points, M, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside, r, w, stats
     )
+    _accumulate(J, r, w, H, g)
     d = np.zeros(6)
     total = cost * n_res + _prior_cost(T, T_prior_inv, Lam, use_prior, d)
     initial_cost = cost
-    H_new, g_new, stats_new, d_new = np.empty((6, 6)), np.empty(6), np.empty(8), np.empty(6)
+    stats_new, d_new = np.empty(8), np.empty(6)
     A, b, delta = np.empty((6, 6)), np.empty(6), np.empty(6)
     lam = lambda_init
     iterations = 0
@@ -411,9 +412,9 @@ def _lm_stage(
         if not _solve(A, b, delta):
             return T, cost, initial_cost, corr, iterations, converged, False
         T_new = _matmul4(T, exp_se3_fast(-delta))
-        cost_new, corr_new = _evaluate_views(
-            T_new, points, M, J, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside,
-            H_new, g_new, stats_new,
+        cost_new, corr_new = _cost_views(
+            T_new, points, M, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside, r_new,
+            w_new, stats_new,
         )  # fmt: skip
         total_new = cost_new * n_res + _prior_cost(T_new, T_prior_inv, Lam, use_prior, d_new)
         step_rad = np.sqrt(delta[3] ** 2 + delta[4] ** 2 + delta[5] ** 2)
@@ -422,7 +423,9 @@ def _lm_stage(
             small_step = step_rad < step_tol_rad and step_rel < step_tol_rel
             small_decrease = (total - total_new) < cost_tol * total
             T, cost, corr, total = T_new, cost_new, corr_new, total_new
-            H[:], g[:], stats[:], d[:] = H_new, g_new, stats_new, d_new
+            r, w, r_new, w_new = r_new, w_new, r, w
+            stats[:], d[:] = stats_new, d_new
+            _accumulate(J, r, w, H, g)  # only kept poses need H and g: most trial steps are rejected
             lam = max(lam / 3.0, 1e-9)
             if small_step or small_decrease:
                 converged = True
@@ -473,8 +476,12 @@ class _Problem:
 
     def evaluate(self, T_cr: np.ndarray) -> _Eval:
         H, g, stats = np.zeros((6, 6)), np.zeros(6), np.zeros(8)
+        r = np.empty((len(self.images), len(self.points)))
+        w = np.empty_like(r)
         T = np.ascontiguousarray(T_cr, np.float64)
-        cost, corr = _evaluate_views(T, *self._kernel_args(), H, g, stats)
+        points, M, J, *rest = self._kernel_args()
+        cost, corr = _cost_views(T, points, M, *rest, r, w, stats)
+        _accumulate(J, r, w, H, g)
         return _Eval(cost, H, g, int(stats[1]), int(stats[2]), stats[3], stats[4], float(corr))
 
     def empty_cost(self) -> float:

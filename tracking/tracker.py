@@ -385,7 +385,7 @@ class EdgeTracker:
             self._buffer.append(events)
             self._buffered += len(events)
         while self._buffered >= n:
-            merged = _concat(self._buffer)
+            merged = EventArray.concatenate(self._buffer)
             out.append(self.track(merged.slice_count(0, n)))
             rest = merged.slice_count(n, len(merged))
             self._buffer, self._buffered = ([rest] if len(rest) else []), len(rest)
@@ -851,15 +851,3 @@ def _renormalised(T: np.ndarray) -> np.ndarray:
     out = np.array(T, dtype=np.float64)
     out[:3, :3] = project_to_so3(out[:3, :3])
     return out
-
-
-def _concat(chunks: list[EventArray]) -> EventArray:
-    if len(chunks) == 1:
-        return chunks[0]
-    return EventArray(
-        np.concatenate([c.t_us for c in chunks]),
-        np.concatenate([c.x for c in chunks]),
-        np.concatenate([c.y for c in chunks]),
-        np.concatenate([c.p for c in chunks]),
-        chunks[0].sensor_wh,
-    )

@@ -52,3 +52,34 @@ def test_invalid_events_are_rejected_clearly():
         EventArray([0, 1], [0], [0], [1], (4, 3))
     with pytest.raises(InputError, match="empty event array"):
         _ = EventArray.empty((4, 3)).start_us
+
+
+def test_concatenate_joins_in_time_order_and_refuses_overlaps():
+    ev = _events()
+    joined = EventArray.concatenate([ev.slice_count(0, 2), EventArray.empty((4, 3)), ev.slice_count(2, 6)])
+    for name in ("t_us", "x", "y", "p"):
+        np.testing.assert_array_equal(getattr(joined, name), getattr(ev, name))
+    assert not joined.t_us.flags.writeable and joined.sensor_wh == (4, 3)
+    assert EventArray.concatenate([ev]) is ev
+    # equal times at a join are sorted; a later chunk starting earlier is not
+    assert len(EventArray.concatenate([ev.slice_count(0, 2), ev.slice_count(1, 3)])) == 4
+    with pytest.raises(InputError, match="overlap in time: one ends at 25 µs, the next starts at 10 µs"):
+        EventArray.concatenate([ev.slice_count(0, 4), ev.slice_count(1, 3)])
+    with pytest.raises(InputError, match="different sensors"):
+        EventArray.concatenate([ev, EventArray([0], [0], [0], [1], (5, 3))])
+    with pytest.raises(InputError, match="at least one"):
+        EventArray.concatenate([])
+
+
+def test_validation_finds_the_first_bad_event_of_a_long_array():
+    n = 100_000
+    t, x, y, p = np.arange(n), np.zeros(n), np.zeros(n), np.ones(n)
+    EventArray(t, x, y, p, (4, 3))
+    t_bad = t.copy()
+    t_bad[70_000] = 5
+    with pytest.raises(InputError, match=r"t_us\[70000\] = 5 < t_us\[69999\] = 69999"):
+        EventArray(t_bad, x, y, p, (4, 3))
+    y_bad = y.copy()
+    y_bad[123] = 3
+    with pytest.raises(InputError, match=r"event 123 at \(x=0, y=3\)"):
+        EventArray(t, x, y_bad, p, (4, 3))

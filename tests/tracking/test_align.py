@@ -75,6 +75,8 @@ def test_the_numba_cost_equals_the_robust_loss_of_the_residuals(scene):
     assert ev.cost == pytest.approx(np.mean(robust_loss(r, "huber", 0.3, 0.9)), rel=1e-9)
     w = robust_weights(r, "huber", 0.3, 0.9)
     np.testing.assert_allclose(ev.g, (t.jacobians * w[:, None]).T @ r, rtol=1e-9, atol=1e-12)
+    J = t.jacobians.reshape(-1, 6)
+    np.testing.assert_allclose(ev.H, (J * w[:, None]).T @ J, rtol=1e-9, atol=1e-12)
 
 
 def test_robust_losses_are_continuous_and_weights_bounded():
