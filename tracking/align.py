@@ -200,13 +200,19 @@ def sample_warped(
 _ROBUST_CODE = {"none": 0, "huber": 1, "tukey": 2}
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)  # 18 % faster (one reciprocal of Z), ~1e-16 apart
+@numba.njit(nogil=True, cache=True, fastmath=True)
 def _residuals(
     points, M, R, t, fx, fy, cx, cy, image, robust, k, gate, inlier_thr, skip_outside, r, w, stats
 ):
     """Warp, sample, residual, robust loss and weight of every keypoint in one view: writes r (K,) and
     w (K,) (0 for skipped keypoints) and adds to stats = [Σρ, #inside, #inliers, Σ M·E, Σ M², Σ M, Σ E,
-    Σ E²]. The Gauss-Newton sums come from :func:`_accumulate`, only for poses the LM keeps."""
+    Σ E²]. The Gauss-Newton sums come from :func:`_accumulate`, only for poses the LM keeps.
+
+    ``fastmath`` (one reciprocal of Z, reassociated sums: 18 % faster, results ~1e-16 apart) assumes
+    finite inputs: template points and images are, and :func:`_cost_views` refuses non-finite poses.
+    Serial on purpose: a prange version gained 15 % alone but thrashed against OpenCV's threads
+    inside the tracker (6x slower frames) on the 2 shared cores this was tuned on.
+    """
     h, wd = image.shape
     rho_gate = 0.0
     if robust == 0:
@@ -304,8 +310,13 @@ def _cost_views(
     T_cr, points, M, images, T_view_cur, cam, robust, k, gate, inlier_thr, skip_outside, r, w, stats
 ):
     """:func:`_residuals` over the views (V, h, w) at ``T_cr`` (views at ``T_view_cur[v] @ T_cr``) into
-    r, w (V, K); stats is overwritten. Returns (mean robust cost, correlation of M and E)."""
+    r, w (V, K); stats is overwritten. Returns (mean robust cost, correlation of M and E); the cost is
+    infinite at a non-finite pose."""
     stats[:] = 0.0
+    if not np.all(np.isfinite(T_cr)):
+        r[:] = 0.0
+        w[:] = 0.0
+        return np.inf, 0.0
     for view in range(images.shape[0]):
         T = _matmul4(T_view_cur[view], T_cr)
         _residuals(

@@ -77,6 +77,13 @@ def test_the_numba_cost_equals_the_robust_loss_of_the_residuals(scene):
     np.testing.assert_allclose(ev.g, (t.jacobians * w[:, None]).T @ r, rtol=1e-9, atol=1e-12)
     J = t.jacobians.reshape(-1, 6)
     np.testing.assert_allclose(ev.H, (J * w[:, None]).T @ J, rtol=1e-9, atol=1e-12)
+    # the residual kernel assumes finite inputs (fastmath): a non-finite pose costs inf, not garbage
+    T_bad = np.eye(4)
+    T_bad[1, 3] = np.nan
+    bad = _Problem(t, view, cfg).evaluate(T_bad)
+    assert bad.cost == np.inf and bad.inside == 0 and not np.any(bad.H)
+    res = align([t], [view], T_bad, cfg, 6.0)
+    assert not res.finite
 
 
 def test_robust_losses_are_continuous_and_weights_bounded():
