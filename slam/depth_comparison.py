@@ -17,6 +17,8 @@ Estimates and ground truth are pooled over the windows per (camera setup, method
 ten metrics are computed once on the pool (:func:`evaluation.compute_depth_metrics`: estimates are
 already clipped to the checkpoint's [zmin, zmax] by the network output mapping; GT is NOT clipped).
 ``n_points`` is the number of pixels that received a depth, with or without GT (the paper's #Points).
+Each pooled error is also split by the GT pixel's class (:mod:`evaluation.gt_classes`: smooth, at a
+depth discontinuity, beyond the DSI's depth range), which says where a method's mean error comes from.
 
 Deviation from the reference, on purpose: a multi-pixel depth map averages overlapping 3x3
 predictions and each pixel of the map is evaluated ONCE; the reference counts every one of the 9
@@ -42,6 +44,7 @@ from tqdm import tqdm
 from core.errors import ConfigError, InputError
 from evaluation import DSEC_BAD_PIX, MVSEC_BAD_PIX, DepthMetrics, StereoConstants, compute_depth_metrics
 from evaluation.depth_metrics import metric_cells
+from evaluation.gt_classes import CLASS_COLUMNS, NO_GT, class_cells, class_errors, gt_pixel_classes
 from geometry.camera import PinholeCamera
 from mapping import ArgmaxDepthConfig, DepthPlanes, Dsi, argmax_depth, morphological_filter, pixel_filter
 from mapping.derdnet import (
@@ -225,6 +228,8 @@ class WindowMaps:
         T_world_rv: (4, 4) pose of the reference view (from the poses that built the DSI).
         camera: the DSI's virtual pinhole.
         gt_m: (H, W) float32 ground-truth depth [m], NaN = none.
+        gt_class: (H, W) int8 class of each GT pixel (:func:`evaluation.gt_classes.gt_pixel_classes`).
+        depth_range_m: (zmin, zmax) of the DSI [m], which the classes were made for.
         confidence: setup -> (H, W) float32 ray-density maximum of its DSI.
         selection: (setup, filter) -> (H, W) bool DERD-Net pixel selection.
         depth_m: (setup, method, filter) -> (H, W) float32 depth [m], NaN = no estimate.
@@ -234,6 +239,8 @@ class WindowMaps:
     T_world_rv: np.ndarray
     camera: PinholeCamera
     gt_m: np.ndarray
+    gt_class: np.ndarray
+    depth_range_m: tuple[float, float]
     confidence: dict[str, np.ndarray]
     selection: dict[tuple[str, str], np.ndarray]
     depth_m: dict[tuple[str, str, str], np.ndarray]
@@ -251,6 +258,8 @@ class DepthComparison:
         windows_us: reference times [µs] of the evaluated windows.
         skipped_us: reference times of windows without ground truth (not evaluated, not counted).
         metrics: (setup, method, filter) -> metrics pooled over the windows, in METHODS order.
+        by_gt_class: (setup, method, filter) -> GT class -> the error split of
+            :func:`evaluation.gt_classes.class_errors` (n_points, mae_m, contribution_m, floor_m).
         weights: the checkpoint sources per weight group.
         maps: per-window maps of the windows asked for (figures).
         timings_s: wall-clock seconds per stage.
@@ -265,6 +274,7 @@ class DepthComparison:
     skipped_us: tuple[int, ...]
     metrics: dict[tuple[str, str, str], DepthMetrics]
     weights: dict[str, list[str]]
+    by_gt_class: dict[tuple[str, str, str], dict[str, dict[str, float | int]]] = field(default_factory=dict)
     maps: tuple[WindowMaps, ...] = ()
     timings_s: dict[str, float] = field(default_factory=dict)
 
@@ -301,6 +311,7 @@ class DepthComparison:
                     "label": method_label(method, cameras),
                     "modality": modality_label(cameras, filter_name),
                     "metrics": values,
+                    "by_gt_class": _json_classes(self.by_gt_class.get((cameras, method, filter_name), {})),
                 }
             )
         filters = {f: pixel_filter(f, self.dataset) for f in FILTERS}
@@ -329,6 +340,13 @@ class DepthComparison:
             "timings_s": self.timings_s,
             "results": results,
         }
+
+
+def _json_classes(split: dict[str, dict[str, float | int]]) -> dict[str, dict[str, float | int | None]]:
+    return {
+        name: {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in fields.items()}
+        for name, fields in split.items()
+    }
 
 
 def bad_pix_constants(sequence: Sequence) -> StereoConstants:
@@ -547,8 +565,8 @@ class WindowEvaluator:
             for f in FILTERS
         }
         self._device_nets: dict[int, torch.nn.Module] = {}
-        # reference time -> (setup, method, filter) -> (estimates, GT at them): the pool, per window
-        self._pooled: dict[int, dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray]]] = {}
+        # reference time -> (setup, method, filter) -> (estimates, GT and GT class at them): the pool
+        self._pooled: dict[int, dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
         self.timings_s = {"dsi": 0.0, "argmax": 0.0, "derdnet": 0.0}
 
     def ground_truth(self, t_ref_us: int) -> tuple[int, np.ndarray] | None:
@@ -584,7 +602,12 @@ class WindowEvaluator:
             )
         config = self.config
         dsis = {"stereo": window.fused, "monocular": window.per_camera["left"]}
-        maps = WindowMaps(int(window.t_ref_us), window.grid.T_world_rv, window.grid.camera, gt_m, {}, {}, {})
+        depth_range = (self.planes.zmin_m, self.planes.zmax_m)
+        gt_class = gt_pixel_classes(gt_m, depth_range)
+        grid = window.grid
+        maps = WindowMaps(
+            int(window.t_ref_us), grid.T_world_rv, grid.camera, gt_m, gt_class, depth_range, {}, {}, {}
+        )
         pooled = self._pooled.setdefault(int(window.t_ref_us), {})
         for cameras in self.setups:
             dsi = dsis[cameras]
@@ -609,7 +632,7 @@ class WindowEvaluator:
                     if method in by_filter[f]:
                         depth = by_filter[f][method]
                         has = np.isfinite(depth)
-                        pooled[(cameras, method, f)] = (depth[has], gt_m[has])
+                        pooled[(cameras, method, f)] = (depth[has], gt_m[has], gt_class[has])
                         maps.depth_m[(cameras, method, f)] = depth
         return maps
 
@@ -627,13 +650,17 @@ class WindowEvaluator:
         if not windows_us:
             raise InputError(f"{self.sequence.name}: no window with ground truth to evaluate")
         order = [(c, m, f) for c in self.setups for m in METHODS for f in FILTERS]
-        metrics = {}
+        metrics, by_class = {}, {}
+        depth_range = (self.planes.zmin_m, self.planes.zmax_m)
         for key in order:
             parts = [self._pooled[int(t)][key] for t in windows_us if key in self._pooled[int(t)]]
             if parts:
-                estimates = np.concatenate([p[0] for p in parts])
-                truths = np.concatenate([p[1] for p in parts])
+                estimates, truths, classes = (np.concatenate([p[i] for p in parts]) for i in range(3))
                 metrics[key] = compute_depth_metrics(estimates, truths, self.constants, int(estimates.size))
+                with_gt = classes != NO_GT
+                by_class[key] = class_errors(
+                    estimates[with_gt], truths[with_gt], classes[with_gt], depth_range
+                )
         return DepthComparison(
             sequence=self.sequence.name,
             dataset=self.sequence.dataset,
@@ -644,6 +671,7 @@ class WindowEvaluator:
             skipped_us=tuple(int(t) for t in skipped_us),
             metrics=metrics,
             weights=self.weights.sources(),
+            by_gt_class=by_class,
             maps=tuple(maps),
             timings_s=dict(self.timings_s),
         )
@@ -775,5 +803,22 @@ def comparison_table(result: DepthComparison, cameras: str) -> str:
     lines = ["| " + " | ".join(headers) + " |", "|" + "|".join([":---", ":---", *["---:"] * 10]) + "|"]
     for method, f, m in result.rows(cameras):
         cells = [method_label(method, cameras), modality_label(cameras, f), *metric_cells(m, unit)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def gt_class_table(result: DepthComparison, cameras: str) -> str:
+    """One setup's rows split by GT pixel class (:data:`evaluation.gt_classes.CLASS_COLUMNS`), lengths
+    in the paper's unit of the dataset; empty when the result has no split."""
+    rows = [(m, f) for m, f, _ in result.rows(cameras) if (cameras, m, f) in result.by_gt_class]
+    if not rows:
+        return ""
+    unit = result.length_unit
+    columns = [c.format(unit=unit) for c in CLASS_COLUMNS]
+    lines = ["| Algorithm | Modality | " + " | ".join(columns) + " |", "|:---|:---|" + "---:|" * len(columns)]
+    scale = 100.0 if unit == "cm" else 1.0
+    for method, f in rows:
+        cells = [method_label(method, cameras), modality_label(cameras, f)]
+        cells += class_cells(result.by_gt_class[(cameras, method, f)], scale)
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

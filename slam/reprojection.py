@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from core.errors import InputError
 from evaluation.depth_metrics import DepthMetrics
@@ -45,10 +45,13 @@ REPORT_FIELDS = ("mae_m", "median_ae_m", "bad_pix_pct", "n_points")
 
 @dataclass(frozen=True, eq=False)
 class PoseSourceDepth:
-    """Depth metrics of every pose source: ``metrics[source][method][filter]``."""
+    """Depth metrics of every pose source: ``metrics[source][method][filter]``, and their errors split
+    by GT pixel class, ``by_gt_class[source][method][filter][class]`` (see
+    :func:`evaluation.gt_classes.class_errors`; empty for runs whose files predate it)."""
 
     comparisons: dict[str, DepthComparison]
     metrics: dict[str, dict[str, dict[str, DepthMetrics]]]
+    by_gt_class: dict[str, dict[str, dict[str, dict]]] = field(default_factory=dict)
 
     def relative_change(self, source: str, reference: str = "gt") -> dict[str, dict[str, dict[str, float]]]:
         """(value(source) - value(reference)) / value(reference) of each report field."""
@@ -175,7 +178,7 @@ def depth_by_pose_source(
     end = min(t.end_us for t in poses.values())
     if time_range_us is not None:
         start, end = max(start, time_range_us[0]), min(end, time_range_us[1])
-    comparisons, metrics = {}, {}
+    comparisons, metrics, by_class = {}, {}, {}
     for source, trajectory in poses.items():
         seq = dataclasses.replace(sequence, trajectory=trajectory, pose_source=source)
         result = run_depth_comparison(
@@ -198,6 +201,11 @@ def depth_by_pose_source(
                 }
                 if found:
                     by_method[name] = found
+                    by_class.setdefault(source, {})[name] = {
+                        f: result.by_gt_class[(cameras, method, f)]
+                        for f in found
+                        if (cameras, method, f) in result.by_gt_class
+                    }
                     break
         metrics[source] = by_method
-    return PoseSourceDepth(comparisons, metrics)
+    return PoseSourceDepth(comparisons, metrics, by_class)

@@ -15,6 +15,7 @@ import numpy as np
 
 from core.errors import InputError
 from evaluation.depth_metrics import DepthMetrics, StereoConstants, compute_depth_metrics
+from evaluation.gt_classes import NO_GT, class_errors
 from evaluation.trajectory_metrics import TrajectoryErrors, trajectory_errors
 from geometry.trajectory import Trajectory
 from sequences.tum import read_tum
@@ -31,11 +32,12 @@ def window_depth(folder: Path) -> PoseSourceDepth:
     if not sources:
         raise InputError(f"{folder} holds no window files; only reprojection runs write them")
     metrics: dict[str, dict[str, dict[str, DepthMetrics]]] = {}
+    by_class: dict[str, dict[str, dict[str, dict]]] = {}
     for source_dir in sources:
         files = sorted(source_dir.glob("*.npz"), key=lambda p: int(p.stem))
-        estimates: dict[tuple[str, str], list[np.ndarray]] = {}
-        truths: dict[tuple[str, str], list[np.ndarray]] = {}
-        constants = None
+        # (method, filter) -> per window (estimates, GT, GT class or None in files that predate classes)
+        pooled: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]] = {}
+        constants, depth_range = None, None
         for path in files:
             with np.load(path) as w:
                 if constants is None:
@@ -43,6 +45,9 @@ def window_depth(folder: Path) -> PoseSourceDepth:
                         float(w["bad_pix_baseline_m"]), float(w["bad_pix_focal_px"]), str(w["bad_pix_name"])
                     )
                 gt = w["depth_gt"]
+                classes = w["gt_class"] if "gt_class" in w else None
+                if "dsi_depth_range_m" in w:
+                    depth_range = tuple(float(v) for v in w["dsi_depth_range_m"])
                 for method in REPORT_METHODS:
                     for f in FILTERS:
                         key = f"depth_{method}_{f}"
@@ -50,18 +55,24 @@ def window_depth(folder: Path) -> PoseSourceDepth:
                             continue
                         d = w[key]
                         has = np.isfinite(d)
-                        estimates.setdefault((method, f), []).append(d[has])
-                        truths.setdefault((method, f), []).append(gt[has])
+                        part = (d[has], gt[has], None if classes is None else classes[has])
+                        pooled.setdefault((method, f), []).append(part)
         if constants is None:
             raise InputError(f"{source_dir} holds no window files")
         by_method: dict[str, dict[str, DepthMetrics]] = {}
-        for (method, f), est in estimates.items():
-            est_all = np.concatenate(est)
+        for (method, f), parts in pooled.items():
+            est_all, gt_all = (np.concatenate([p[i] for p in parts]) for i in range(2))
             by_method.setdefault(method, {})[f] = compute_depth_metrics(
-                est_all, np.concatenate(truths[(method, f)]), constants, int(est_all.size)
+                est_all, gt_all, constants, int(est_all.size)
             )
+            if depth_range is not None and all(p[2] is not None for p in parts):
+                classes_all = np.concatenate([p[2] for p in parts])
+                with_gt = classes_all != NO_GT
+                by_class.setdefault(source_dir.name, {}).setdefault(method, {})[f] = class_errors(
+                    est_all[with_gt], gt_all[with_gt], classes_all[with_gt], depth_range
+                )
         metrics[source_dir.name] = by_method
-    return PoseSourceDepth({}, metrics)
+    return PoseSourceDepth({}, metrics, by_class)
 
 
 def _estimate(run_dir: Path) -> Trajectory:

@@ -10,7 +10,9 @@ Layout (times are µs on the sequence clock, depth in metres, NaN = no estimate)
     windows/<pose source>/<t_us>.npz    every window of the reprojection depth comparison
         t_us, T_world_rv, K, size_wh, cameras, bad_pix_baseline_m, bad_pix_focal_px, bad_pix_name,
         selection_<filter>, depth_<method>_<filter> (methods mcemvs / derdnet as in report.json,
-        filters orig / denser) and depth_gt (at the pixels that have an estimate)
+        filters orig / denser), depth_gt and gt_class (int8, evaluation.gt_classes: 0 smooth,
+        1 discontinuity, 2 beyond range, -1 none), both at the pixels that have an estimate, and
+        dsi_depth_range_m (zmin, zmax) of the DSI
     windows/<pose source>/<t_us>.ply    DERD-Net's F_orig points in the world frame (field depth)
 
 Ground truth is kept only where some estimate exists: that is all the depth metrics read, and it
@@ -26,6 +28,7 @@ import numpy as np
 
 from core.atomic import atomic_output
 from evaluation.depth_metrics import StereoConstants
+from evaluation.gt_classes import NO_GT
 from geometry.camera import PinholeCamera
 from mapping.depth_map import SemiDenseDepth
 from mapping.ply import write_ply
@@ -42,11 +45,12 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
         np.savez_compressed(f, **arrays)
 
 
-def _gt_at_estimates(gt_m: np.ndarray, estimates: list[np.ndarray]) -> np.ndarray:
-    has = np.zeros(gt_m.shape, bool)
+def _at_estimates(values: np.ndarray, estimates: list[np.ndarray], fill: float) -> np.ndarray:
+    """``values`` (H, W) where any estimate exists, ``fill`` elsewhere (same dtype)."""
+    has = np.zeros(values.shape, bool)
     for d in estimates:
         has |= np.isfinite(d)
-    return np.where(has, gt_m, np.nan).astype(np.float32)
+    return np.where(has, values, fill).astype(values.dtype)
 
 
 def _points_world(depth_m: np.ndarray, camera: PinholeCamera, T_world_rv: np.ndarray) -> np.ndarray:
@@ -81,7 +85,9 @@ class KeyframeWriter(NullObserver):
             **{f"depth_{name}": np.asarray(d, np.float32) for name, d in maps.items()},
         }
         if "gt" in kf.depth_maps_m:
-            arrays["depth_gt"] = _gt_at_estimates(np.asarray(kf.depth_maps_m["gt"]), list(maps.values()))
+            arrays["depth_gt"] = _at_estimates(
+                np.asarray(kf.depth_maps_m["gt"], np.float32), list(maps.values()), np.nan
+            )
         stem = f"{kf.index:04d}_{kf.t_us}"
         _save_npz(self.folder / f"{stem}.npz", arrays)
         if maps:
@@ -129,7 +135,9 @@ class WindowWriter:
             "bad_pix_name": np.str_(self.bad_pix.name),
             **selection,
             **depth,
-            "depth_gt": _gt_at_estimates(maps.gt_m, list(depth.values())),
+            "depth_gt": _at_estimates(np.asarray(maps.gt_m, np.float32), list(depth.values()), np.nan),
+            "gt_class": _at_estimates(maps.gt_class, list(depth.values()), NO_GT),
+            "dsi_depth_range_m": np.asarray(maps.depth_range_m, np.float64),
         }
         _save_npz(out / f"{maps.t_ref_us}.npz", arrays)
         if "depth_derdnet_orig" in depth:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from evaluation.depth_metrics import DepthMetrics
+from evaluation.gt_classes import CLASS_COLUMNS, CLASS_LEGEND, class_cells
 from evaluation.trajectory_metrics import POORLY_CONDITIONED, TrajectoryErrors
 from slam.reprojection import REPORT_FIELDS, PoseSourceDepth
 
@@ -37,6 +38,9 @@ def build_report(
                 relative_change: {<pose source>: {<method>: {<filter>: {same keys, relative}}}}}
                pose sources "gt" and "tracked"; methods "mcemvs" (argmax) and "derdnet"
         depth_full: all ten metrics, same nesting
+        depth_by_gt_class: {<pose source>: {<method>: {<filter>: {<class>: {n_points, mae_m,
+                   contribution_m, floor_m}}}}}, classes smooth / discontinuity / beyond_range
+                   (evaluation.gt_classes; absent in re-evaluations of runs older than it)
         figures: {depth_comparison: {file, t_us: the window shown}}
         timing_s: {total, <pose source>.dsi, <pose source>.argmax, <pose source>.derdnet, tracking, mapping}
                   (gt.* is part of mapping when the keyframe windows served both, see GtPoseWindows)
@@ -55,6 +59,7 @@ def build_report(
         "tracking": {**errors.to_dict(), "unaligned": _unaligned(unaligned)},
         "depth": short,
         "depth_full": {k: v for k, v in full.items() if k != "relative_change"},
+        **({"depth_by_gt_class": depth.by_gt_class} if depth.by_gt_class else {}),
         "timing_s": timings_s,
     }
 
@@ -102,6 +107,7 @@ def report_markdown(report: dict) -> str:
                     f"| {source} | {names[method]} | F_{f} | {m['mae_m']:.3f} | {m['median_ae_m']:.3f} | "
                     f"{m['bad_pix_pct']:.2f} | {m['n_points']} | {d_mean} | {d_median} |"
                 )
+    lines += _class_table(report, names)
     figure = report.get("figures", {}).get("depth_comparison")
     if figure is not None:
         lines += [
@@ -119,6 +125,27 @@ def report_markdown(report: dict) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _class_table(report: dict, names: dict[str, str]) -> list[str]:
+    """Where the mean errors come from: the depth rows split by GT pixel class (none for old runs)."""
+    split = report.get("depth_by_gt_class")
+    if not split:
+        return []
+    columns = [c.format(unit="m") for c in CLASS_COLUMNS]
+    lines = [
+        "",
+        "Where the mean errors come from. " + CLASS_LEGEND,
+        "",
+        "| Poses | Method | Pixels | " + " | ".join(columns) + " |",
+        "|:---|:---|:---|" + "---:|" * len(columns),
+    ]
+    for source, by_method in split.items():
+        for method, by_f in by_method.items():
+            for f, classes in by_f.items():
+                cells = [source, names[method], f"F_{f}", *class_cells(classes)]
+                lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def tracking_report(

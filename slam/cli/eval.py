@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from core.errors import ConfigError
+from evaluation.gt_classes import CLASS_LEGEND
 from mapping.pixel_selection import confidence_to_u8
 from sequences.registry import open_sequence
 from slam.cli import eval_run, eval_traj
@@ -39,6 +40,7 @@ from slam.depth_comparison import (
     WindowMaps,
     comparison_table,
     default_weights,
+    gt_class_table,
     run_depth_comparison,
 )
 
@@ -209,6 +211,9 @@ def report_markdown(result: DepthComparison, figure_rows: int) -> str:
     titles = {"stereo": "Stereo (fused DSIs)", "monocular": "Monocular (left DSIs)"}
     for cameras in result.camera_setups:
         lines += ["", f"## {titles[cameras]}", "", comparison_table(result, cameras).rstrip()]
+        split = gt_class_table(result, cameras)
+        if split:
+            lines += ["", "Where the mean errors come from. " + CLASS_LEGEND, "", split.rstrip()]
     lines += [
         "",
         f"![comparison](fig_comparison.png) — {figure_rows} window(s); columns: "

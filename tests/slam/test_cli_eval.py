@@ -80,6 +80,13 @@ def test_json_has_every_combination(run_dir):
     assert set(found) == {(c, m, f) for c in CAMERA_SETUPS for m in METHODS for f in FILTERS}
     for key, metrics in found.items():
         assert all(metrics[name] is not None for name in TEN_METRICS), key
+    # the GT-class split covers the same points: its contributions add up to the mean error
+    for r in report["results"]:
+        split = r["by_gt_class"]
+        assert set(split) == {"smooth", "discontinuity", "beyond_range"}
+        total = sum(c["contribution_m"] for c in split.values())
+        assert total == pytest.approx(r["metrics"]["mae_m"], rel=1e-9), (r["method"], r["filter"])
+        assert all(c["floor_m"] <= c["contribution_m"] + 1e-12 for c in split.values())
     assert report["weights"]["single"] == [str(Path(p)) for p in report["weights"]["single"]]
 
 
@@ -90,7 +97,9 @@ def test_markdown_has_the_papers_tables(run_dir):
     assert "## Stereo" in text and "## Monocular" in text
     for row in ("| MC-EMVS | stereo + F_orig |", "| EMVS + MF | monocular + F_denser |", "| DERD-Net |"):
         assert row in text, row
-    assert text.count("| DERD-Net multi-pixel without EL |") == 4  # 2 setups x 2 filters
+    # 2 setups x 2 filters, in the metric tables and in the tables split by GT class
+    assert text.count("| DERD-Net multi-pixel without EL |") == 8
+    assert text.count("Where the mean errors come from.") == 2
 
 
 def test_figure_is_a_grid_of_windows_by_columns(run_dir):

@@ -91,9 +91,23 @@ def test_slam_eval_reproduces_the_reprojection_report(reprojection_run, tmp_path
                         assert again[section][source][method][f][key] == pytest.approx(
                             value, rel=1e-9, abs=1e-12
                         )
+    # the GT-class split, pooled again from the window files' gt_class
+    split, split_again = original["depth_by_gt_class"], again["depth_by_gt_class"]
+    assert set(split) == {"gt", "tracked"}
+    for source, by_method in split.items():
+        for method, by_filter in by_method.items():
+            for f, classes in by_filter.items():
+                mae = original["depth"][source][method][f]["mae_m"]
+                assert sum(c["contribution_m"] for c in classes.values()) == pytest.approx(mae, rel=1e-9)
+                for name, fields in classes.items():
+                    for key, value in fields.items():
+                        assert split_again[source][method][f][name][key] == pytest.approx(
+                            value, rel=1e-9, abs=1e-12, nan_ok=True
+                        )
     for key in ("ate_rmse_m", "are_rmse_deg", "num_pairs"):
         assert again["tracking"][key] == pytest.approx(original["tracking"][key], rel=1e-6)
     assert "| tracked | DERD-Net | F_orig |" in capsys.readouterr().out
+    assert "Where the mean errors come from." in (reprojection_run / "report.md").read_text()
 
 
 def test_slam_eval_run_dir_shorthand_and_other_alignment(reprojection_run, tmp_path):
