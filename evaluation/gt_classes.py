@@ -1,8 +1,8 @@
 """Where depth errors come from: ground-truth pixels split into classes that no method handles alike.
 
 Mean errors of semi-dense event depth are dominated by a few gross errors, and two kinds of pixels
-cause most of them (on the synthetic street, 18 % of the F_orig pixels carry two thirds of DERD-Net's
-mean error):
+cause most of them (on the synthetic street, the quarter of the F_orig pixels in these two classes
+carries three quarters of DERD-Net's mean error):
 
 * ``beyond_range``: GT outside the DSI's depth range [zmin, zmax]. Every estimate lies inside it, so
   each such pixel errs by at least its distance to the range (``floor_m``). The paper's protocol does
