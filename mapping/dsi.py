@@ -226,6 +226,7 @@ def accumulate_dsi(
     voting: Voting = "bilinear",
     packet_size: int = PACKET_SIZE,
     out: np.ndarray | None = None,
+    overwrite: bool = False,
     num_threads: int | None = None,
 ) -> Dsi:
     """Back-project one camera's events into the DSI of ``grid``.
@@ -237,8 +238,10 @@ def accumulate_dsi(
         voting: ``"bilinear"`` (EMVS) or ``"nearest"``.
         packet_size: events sharing one pose; the last packet may be shorter (it is posed at its own
             middle event, whereas the reference implementation drops it).
-        out: optional (D, H, W) float32 volume to add the votes to (e.g. to reuse memory); zeroed
-            volumes are made otherwise.
+        out: optional (D, H, W) float32 volume to add the votes to (e.g. to reuse memory); a fresh
+            volume is made otherwise.
+        overwrite: replace ``out``'s contents by the votes instead of adding to them (a reused volume
+            then needs no zeroing: the same DSI, two passes over the volume fewer).
         num_threads: numba threads (None keeps numba's current setting).
 
     Returns:
@@ -255,7 +258,7 @@ def accumulate_dsi(
             f"come from a {events.sensor_wh[0]}x{events.sensor_wh[1]} sensor"
         )
     if out is None:
-        votes = np.zeros(grid.shape, dtype=np.float32)
+        votes, overwrite = np.empty(grid.shape, dtype=np.float32), True  # written once, never read first
     else:
         if out.dtype != np.float32 or out.shape != grid.shape or not out.flags.c_contiguous:
             raise InputError(
@@ -264,6 +267,8 @@ def accumulate_dsi(
         votes = out
     if len(events) == 0:
         warnings.warn("empty event window: the DSI has no votes", RuntimeWarning, stacklevel=2)
+        if overwrite:
+            votes.fill(0.0)
         return Dsi(votes, grid)
 
     transfer = transfer_to_reference_plane(events, camera, grid, packet_size, num_threads)
@@ -277,6 +282,7 @@ def accumulate_dsi(
             transfer.shift_x,
             transfer.shift_y,
             votes,
+            overwrite,
         )
     return Dsi(votes, grid)
 

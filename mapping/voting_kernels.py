@@ -7,9 +7,11 @@ the core's L2 cache while all events stream through it.
 Voting runs in two passes per packet and plane: the first computes every event's voxel index and
 weights without touching the volume (branch-free, vectorisable); the second scatters them. Events
 that miss the plane are sent to a padding voxel instead of being skipped, so the scatter loop has no
-branch. Votes go to a private padded plane that is added to the volume at the end. Each voxel still
-receives its votes in event order with the reference's float32 arithmetic, so a DSI built from zero
-is bit-identical to the straightforward loop (benchmarks/bench_dsi.py measures the gain).
+branch. Votes go to a private padded plane that is added to the volume at the end, or with
+``overwrite`` written over it: a reused volume then needs no zeroing pass, and the plane is never
+read (two passes over 123 MB fewer for a 640x480x100 DSI). Each voxel still receives its votes in
+event order with the reference's float32 arithmetic, so a DSI built from zero (or overwritten) is
+bit-identical to the straightforward loop (benchmarks/bench_dsi.py measures the gain).
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ def vote_bilinear(
     shift_x: np.ndarray,
     shift_y: np.ndarray,
     votes: np.ndarray,
+    overwrite: bool = False,
 ) -> None:
     """Add one bilinear vote per event and plane, exactly as EMVS' ``accumulateGridValueAt``.
 
@@ -80,7 +83,7 @@ def vote_bilinear(
         x0, y0: (N,) float32 event positions on plane Z0 [virtual px].
         packet_starts: (P + 1,) int64.
         scale, shift_x, shift_y: (P, D) float32 per-packet, per-plane homothety coefficients.
-        votes: (D, H, W) float32, accumulated in place.
+        votes: (D, H, W) float32, accumulated in place (``overwrite``: replaced by the votes).
     """
     num_planes, height, width = votes.shape
     num_packets = packet_starts.shape[0] - 1
@@ -123,7 +126,7 @@ def vote_bilinear(
         plane = votes[k]
         for r in range(height):
             for c in range(width):
-                plane[r, c] += padded[r * stride + c]
+                plane[r, c] = padded[r * stride + c] if overwrite else plane[r, c] + padded[r * stride + c]
 
 
 @numba.njit(parallel=True, nogil=True, cache=True)
@@ -135,6 +138,7 @@ def vote_nearest(
     shift_x: np.ndarray,
     shift_y: np.ndarray,
     votes: np.ndarray,
+    overwrite: bool = False,
 ) -> None:
     """Add one vote per event and plane to the nearest voxel (``floor(X + 0.5)``); see vote_bilinear."""
     num_planes, height, width = votes.shape
@@ -166,4 +170,4 @@ def vote_nearest(
         plane = votes[k]
         for r in range(height):
             for c in range(width):
-                plane[r, c] += flat[r * width + c]
+                plane[r, c] = flat[r * width + c] if overwrite else plane[r, c] + flat[r * width + c]

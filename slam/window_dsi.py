@@ -69,7 +69,8 @@ class DsiVolumes:
     """A set of volumes that successive window builds write their DSIs into, instead of fresh ones.
 
     A fresh 640x480x100 float32 volume costs a first touch of 123 MB (page faults) at every build,
-    about a quarter of a stereo window's build time in a busy process; a reused one only its zeroing.
+    about a quarter of a stereo window's build time in a busy process; a reused one nothing (the votes
+    are written over it, ``accumulate_dsi(..., overwrite=True)``).
     The price: a window built into the set is valid only until the next build into it, so only callers
     that are done with a window (its depth made, its observers told) before the next build share one.
     """
@@ -82,12 +83,6 @@ class DsiVolumes:
         volume = self._volumes.get(name)
         if volume is None or volume.shape != shape:
             volume = self._volumes[name] = np.empty(shape, np.float32)
-        return volume
-
-    def zeroed(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
-        """The volume ``name`` of this shape, all zeros."""
-        volume = self.empty(name, shape)
-        volume.fill(0.0)
         return volume
 
 
@@ -154,8 +149,10 @@ class WindowDsiBuilder:
         for name, posed in self._cameras.items():
             events = self.sequence.events[name].read(w0, w1)
             counts[name] = len(events)
-            out = None if volumes is None else volumes.zeroed(name, grid.shape)
-            per_camera[name] = accumulate_dsi(events, posed, grid, voting=self.config.voting, out=out)
+            out = None if volumes is None else volumes.empty(name, grid.shape)
+            per_camera[name] = accumulate_dsi(
+                events, posed, grid, voting=self.config.voting, out=out, overwrite=out is not None
+            )
         t_dsi = time.perf_counter() - t_start
         if len(per_camera) == 1:
             fused = per_camera["left"]

@@ -88,3 +88,11 @@ def test_votes_are_added_to_existing_content(transfer):
     votes = np.full((D, H, W), 2.0, np.float32)
     vote_bilinear(*transfer, votes)
     np.testing.assert_allclose(votes, fresh + 2.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize(("voting", "kernel"), [("bilinear", vote_bilinear), ("nearest", vote_nearest)])
+def test_overwrite_replaces_any_content_bit_identically(transfer, voting, kernel):
+    expected = reference_votes(*transfer, voting)
+    votes = np.full((D, H, W), np.nan, np.float32)  # whatever a reused volume held
+    kernel(*transfer, votes, True)
+    np.testing.assert_array_equal(votes, expected)

@@ -82,7 +82,7 @@ def test_builds_into_one_volume_set_equal_fresh_builds(seq):
         np.testing.assert_array_equal(first.fused.votes, builder.build(t1).fused.votes)
         second = builder.build(t2, keep_cameras=keep, volumes=volumes)
         fresh = builder.build(t2)
-        np.testing.assert_array_equal(second.fused.votes, fresh.fused.votes)  # zeroed, not accumulated
+        np.testing.assert_array_equal(second.fused.votes, fresh.fused.votes)  # overwritten, not accumulated
         for name, dsi in second.per_camera.items():
             np.testing.assert_array_equal(dsi.votes, fresh.per_camera[name].votes)
         assert second.fused.votes is first.fused.votes  # the same memory: the first window is gone
