@@ -113,7 +113,9 @@ def report_markdown(report: dict) -> str:
         lines += [
             "",
             f"Depth at {figure['t_us'] / 1e6:.6f} s (rows: GT poses, tracked poses; inverse "
-            "depth, near = red):",
+            "depth, near = red"
+            + ("; last column: the GT class of DERD-Net's pixels" if "depth_by_gt_class" in report else "")
+            + "):",
             "",
             f"![depth comparison]({figure['file']})",
         ]

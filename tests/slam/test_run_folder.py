@@ -282,9 +282,16 @@ def test_depth_grid_shows_the_middle_window_of_both_pose_sources(reprojection_ru
     with np.load(reprojection_run / "windows" / "tracked" / f"{t_us}.npz") as w:
         w_px, h_px = (int(v) for v in w["size_wh"])
         derd = np.isfinite(w["depth_derdnet_orig"])
-    assert grid.shape == (2 * h_px, 4 * w_px, 3)
+        classes = w["gt_class"]
+    assert grid.shape == (2 * h_px, 5 * w_px, 3)
     tile = grid[h_px:, 2 * w_px : 3 * w_px].copy()
     tile[:24] = 0  # the label
     lit = tile.any(axis=2)
     assert np.array_equal(lit[24:], derd[24:])  # coloured exactly where DERD-Net gave a depth
+    # the GT-class column: each DERD-Net pixel with GT in its class's colour (PNG is lossless)
+    from slam.cli.run_figures import CLASS_BGR
+
+    tile = grid[h_px:, 4 * w_px :][24:]
+    for code, bgr in CLASS_BGR.items():
+        np.testing.assert_array_equal(np.all(tile == bgr, axis=2), (derd & (classes == code))[24:])
     assert "![depth comparison](depth_comparison.png)" in (reprojection_run / "report.md").read_text()
