@@ -156,9 +156,6 @@ class CameraRig:
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_undistortion": {}}  # tables are recomputed, not pickled
 
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-
     @property
     def is_stereo(self) -> bool:
         return "right" in self.cameras

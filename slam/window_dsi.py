@@ -151,7 +151,7 @@ class WindowDsiBuilder:
             counts[name] = len(events)
             out = None if volumes is None else volumes.empty(name, grid.shape)
             per_camera[name] = accumulate_dsi(
-                events, posed, grid, voting=self.config.voting, out=out, overwrite=out is not None
+                events, posed, grid, voting=self.config.voting, out=out, overwrite=True
             )
         t_dsi = time.perf_counter() - t_start
         if len(per_camera) == 1:
