@@ -130,3 +130,18 @@ def class_cells(split: dict[str, dict[str, float | int]], length_scale: float = 
     n = int(beyond["n_points"])
     cells.append(f"{length_scale * float(beyond['floor_m']) * total / n:.3f}" if n else "–")
     return cells
+
+
+def class_table(
+    label_headers: list[str], rows: list[tuple[list[str], dict]], unit: str = "m", length_scale: float = 1.0
+) -> list[str]:
+    """Markdown lines of a table of :func:`class_errors` splits: the ``label_headers`` columns, then
+    :data:`CLASS_COLUMNS` (lengths in ``unit``, times ``length_scale``); one row per (labels, split)."""
+    columns = [*label_headers, *(c.format(unit=unit) for c in CLASS_COLUMNS)]
+    lines = [
+        "| " + " | ".join(columns) + " |",
+        "|" + ":---|" * len(label_headers) + "---:|" * len(CLASS_COLUMNS),
+    ]
+    for labels, split in rows:
+        lines.append("| " + " | ".join([*labels, *class_cells(split, length_scale)]) + " |")
+    return lines

@@ -44,7 +44,7 @@ from tqdm import tqdm
 from core.errors import ConfigError, InputError
 from evaluation import DSEC_BAD_PIX, MVSEC_BAD_PIX, DepthMetrics, StereoConstants, compute_depth_metrics
 from evaluation.depth_metrics import metric_cells
-from evaluation.gt_classes import CLASS_COLUMNS, NO_GT, class_cells, class_errors, gt_pixel_classes
+from evaluation.gt_classes import NO_GT, class_errors, class_table, gt_pixel_classes
 from geometry.camera import PinholeCamera
 from mapping import ArgmaxDepthConfig, DepthPlanes, Dsi, argmax_depth, morphological_filter, pixel_filter
 from mapping.derdnet import (
@@ -810,15 +810,14 @@ def comparison_table(result: DepthComparison, cameras: str) -> str:
 def gt_class_table(result: DepthComparison, cameras: str) -> str:
     """One setup's rows split by GT pixel class (:data:`evaluation.gt_classes.CLASS_COLUMNS`), lengths
     in the paper's unit of the dataset; empty when the result has no split."""
-    rows = [(m, f) for m, f, _ in result.rows(cameras) if (cameras, m, f) in result.by_gt_class]
+    split = result.by_gt_class
+    rows = [
+        ([method_label(m, cameras), modality_label(cameras, f)], split[(cameras, m, f)])
+        for m, f, _ in result.rows(cameras)
+        if (cameras, m, f) in split
+    ]
     if not rows:
         return ""
     unit = result.length_unit
-    columns = [c.format(unit=unit) for c in CLASS_COLUMNS]
-    lines = ["| Algorithm | Modality | " + " | ".join(columns) + " |", "|:---|:---|" + "---:|" * len(columns)]
-    scale = 100.0 if unit == "cm" else 1.0
-    for method, f in rows:
-        cells = [method_label(method, cameras), modality_label(cameras, f)]
-        cells += class_cells(result.by_gt_class[(cameras, method, f)], scale)
-        lines.append("| " + " | ".join(cells) + " |")
+    lines = class_table(["Algorithm", "Modality"], rows, unit, 100.0 if unit == "cm" else 1.0)
     return "\n".join(lines) + "\n"

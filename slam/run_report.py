@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from evaluation.depth_metrics import DepthMetrics
-from evaluation.gt_classes import CLASS_COLUMNS, CLASS_LEGEND, class_cells
+from evaluation.gt_classes import CLASS_LEGEND, class_table
 from evaluation.trajectory_metrics import POORLY_CONDITIONED, TrajectoryErrors
 from slam.reprojection import REPORT_FIELDS, PoseSourceDepth
 
@@ -134,20 +134,14 @@ def _class_table(report: dict, names: dict[str, str]) -> list[str]:
     split = report.get("depth_by_gt_class")
     if not split:
         return []
-    columns = [c.format(unit="m") for c in CLASS_COLUMNS]
-    lines = [
-        "",
-        "Where the mean errors come from. " + CLASS_LEGEND,
-        "",
-        "| Poses | Method | Pixels | " + " | ".join(columns) + " |",
-        "|:---|:---|:---|" + "---:|" * len(columns),
+    rows = [
+        ([source, names[method], f"F_{f}"], classes)
+        for source, by_method in split.items()
+        for method, by_f in by_method.items()
+        for f, classes in by_f.items()
     ]
-    for source, by_method in split.items():
-        for method, by_f in by_method.items():
-            for f, classes in by_f.items():
-                cells = [source, names[method], f"F_{f}", *class_cells(classes)]
-                lines.append("| " + " | ".join(cells) + " |")
-    return lines
+    table = class_table(["Poses", "Method", "Pixels"], rows)
+    return ["", "Where the mean errors come from. " + CLASS_LEGEND, "", *table]
 
 
 def tracking_report(
