@@ -6,8 +6,9 @@ All in one run, variants interleaved per repeat (the cores may be shared), media
   the same thread count (bfloat16: oneDNN, AMX where the CPU has it);
 * Sub-DSIs per second of the fast forward (:class:`FastDerdNet`) for a single-pixel and a
   multi-pixel network (``--planes`` x 7x7 random Sub-DSIs, ``--batch`` per call), in float32 and
-  with ``precision="bfloat16"``, and of the plain nn.Module forward on the first ``--module-batch``
-  of them (256: its fastest batch here);
+  with ``precision="bfloat16"``, of the same fast forward as torch ops (``compiled=False``: the GPU
+  path, run on the CPU) and of the plain nn.Module forward on the first ``--module-batch`` of them
+  (256: its fastest batch here);
 * achieved GFLOP/s = counted model FLOPs per Sub-DSI x Sub-DSIs/s, and its fraction of the peak
   (bfloat16 rates against both peaks). The count is the model's multiply-adds x 2 (27 conv taps
   per conv output, GRU input and hidden projections of every step, dense layers); biases and the
@@ -99,6 +100,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     single, multi = DerdNet(3, 1).eval(), DerdNet(3, 9).eval()
     fast_single, fast_multi = FastDerdNet(single), FastDerdNet(multi)
+    ops_single, ops_multi = FastDerdNet(single, compiled=False), FastDerdNet(multi, compiled=False)
     bf16_single = FastDerdNet(single, precision="bfloat16")
     bf16_multi = FastDerdNet(multi, precision="bfloat16")
     x = torch.from_numpy(random_sub_dsis(rng, args.batch, args.planes))
@@ -123,6 +125,8 @@ def main() -> None:
         "peak_bf16": lambda: torch.mm(a16, b16),
         "fast_single": lambda: fast_single(x),
         "fast_multi": lambda: fast_multi(x),
+        "ops_single": lambda: ops_single(x),
+        "ops_multi": lambda: ops_multi(x),
         "bf16_single": lambda: bf16_single(x),
         "bf16_multi": lambda: bf16_multi(x),
         "module_single": lambda: single(xm),
@@ -151,6 +155,10 @@ def main() -> None:
         with torch.no_grad():
             err_single = (fast_single(x[:256]) - single(x[:256])).abs().max().item()
             err_multi = (fast_multi(x[:256]) - multi(x[:256])).abs().max().item()
+            err_ops = max(
+                (ops_single(x[:256]) - single(x[:256])).abs().max().item(),
+                (ops_multi(x[:256]) - multi(x[:256])).abs().max().item(),
+            )
         bf16_err = max(
             (bf16_single(x) - fast_single(x)).abs().max().item(),
             (bf16_multi(x) - fast_multi(x)).abs().max().item(),
@@ -167,6 +175,7 @@ def main() -> None:
     flops9 = model_flops(args.planes, outputs=9)
     rate1, rate9 = args.batch / med["fast_single"], args.batch / med["fast_multi"]
     mod1, mod9 = args.module_batch / med["module_single"], args.module_batch / med["module_multi"]
+    ops1, ops9 = args.batch / med["ops_single"], args.batch / med["ops_multi"]
     gflops1, gflops9 = rate1 * flops1 / 1e9, rate9 * flops9 / 1e9
     rate1_16, rate9_16 = args.batch / med["bf16_single"], args.batch / med["bf16_multi"]
     gflops1_16, gflops9_16 = rate1_16 * flops1 / 1e9, rate9_16 * flops9 / 1e9
@@ -179,10 +188,12 @@ def main() -> None:
         f"{flops9 / 1e6:.3f} (multi)"
     )
     print(
-        f"single: {rate1:.0f} Sub-DSIs/s = {gflops1:.1f} GFLOP/s ({gflops1 / peak:.0%}); module {mod1:.0f}/s"
+        f"single: {rate1:.0f} Sub-DSIs/s = {gflops1:.1f} GFLOP/s ({gflops1 / peak:.0%}); torch ops "
+        f"{ops1:.0f}/s, module {mod1:.0f}/s"
     )
     print(
-        f"multi:  {rate9:.0f} Sub-DSIs/s = {gflops9:.1f} GFLOP/s ({gflops9 / peak:.0%}); module {mod9:.0f}/s"
+        f"multi:  {rate9:.0f} Sub-DSIs/s = {gflops9:.1f} GFLOP/s ({gflops9 / peak:.0%}); torch ops "
+        f"{ops9:.0f}/s, module {mod9:.0f}/s"
     )
     for label, rate, gf in (("single", rate1_16, gflops1_16), ("multi", rate9_16, gflops9_16)):
         print(
@@ -202,6 +213,10 @@ def main() -> None:
         "repeats": args.repeats,
         "subdsi_per_s": round(rate1),
         "subdsi_per_s_multipixel": round(rate9),
+        "torch_ops_subdsi_per_s": round(ops1),
+        "torch_ops_subdsi_per_s_multipixel": round(ops9),
+        "speedup_vs_torch_ops": round(rate1 / ops1, 2),
+        "speedup_vs_torch_ops_multipixel": round(rate9 / ops9, 2),
         "module_subdsi_per_s": round(mod1),
         "module_subdsi_per_s_multipixel": round(mod9),
         "speedup_vs_module": round(rate1 / mod1, 1),
@@ -222,6 +237,7 @@ def main() -> None:
         "module_subdsi_per_cpu_s": round(args.module_batch / med_cpu["module_single"]),
         "matmul_peak_gflop_per_cpu_s": round(2 * PEAK_SIZE**3 / med_cpu["peak"] / 1e9, 1),
         "max_abs_diff_vs_module": max(err_single, err_multi),
+        "max_abs_diff_vs_module_torch_ops": err_ops,
         "max_abs_diff_500px_map_m": float(np.nanmax(np.abs(fast_map - module_map))),
         # precision="bfloat16": bf16 conv and GRU input projections, float32 recurrence
         "subdsi_per_s_bf16": round(rate1_16),

@@ -1,10 +1,23 @@
 """Fast inference forward of DERD-Net (one network or an ensemble), :class:`DerdNet` to float32 round-off.
 
 :class:`DerdNet` stays the training / checkpoint model; :class:`FastDerdNet` packs the weights of one
-or more of them once and evaluates the same function with a few large GEMMs and in-place ops:
+or more of them once and evaluates the same function tile by tile (``tile`` Sub-DSIs), in one of
+two ways:
 
-- **time-major tiles.** A tile of ``tile`` Sub-DSIs is copied once to (T, b, 2 S^2) plane pairs
-  (2t, 2t+1), so every GRU step works on contiguous (b, .) row blocks.
+**compiled, on the CPU (the default there).** Each float32 tile is one GIL-free numba call
+(:mod:`~mapping.derdnet.cpu_forward`): a direct conv vectorised over the tile's Sub-DSIs (27
+multiply-adds per output), the GRU input projections and hidden GEMMs through BLAS, the gates of a
+step fused into one pass, every member of an ensemble and the dense head in the same call. With
+bfloat16 the recurrence of each chunk of steps is one such call. Measured in
+``benchmarks/bench_derd.py`` on 2 shared cores: 1.4-1.55x the torch-op path below, which on two
+worker threads spent a third of its time queueing for the GIL (two workers gave 1.36x one worker,
+two processes 2x).
+
+**torch ops (a GPU, or** ``compiled=False`` **).** The same function as a few large GEMMs and
+in-place ops:
+
+- **time-major tiles.** A tile is copied once to (T, b, 2 S^2) plane pairs (2t, 2t+1), so every GRU
+  step works on contiguous (b, .) row blocks.
 - **conv as banded GEMMs.** The Conv3d (1 -> C, kernel 3, depth stride 2, depth padding 1) is
   linear before its ReLU: GRU step t reads planes 2t-1, 2t, 2t+1, so the pre-activation of step t is
   ``pair_t @ W_pair + odd_{t-1} @ W_prev + b`` with dense matrices built from the 27 kernel taps (the
@@ -18,11 +31,13 @@ or more of them once and evaluates the same function with a few large GEMMs and 
   sigmoid, addcmul, tanh and ``lerp`` (h' = n + z (h - n)) -- six ops a step, no allocation.
 - **tiles** keep one step's working set (h, the step's projections, W_hh) in the L2 cache; the
   members of an ensemble run on the same tile while it is cached.
-- **threads over tiles, not inside ops.** On the CPU with n > 1 torch threads the tiles run on n
-  worker threads while torch's intra-op threads are set to 1 (restored afterwards). The ops are
-  small (a 128 x 100 x 300 GEMM, 13k-element gates), so intra-op threading would add a barrier to
-  each of ~300 ops per tile, and on shared cores a descheduled team thread stalls every barrier
-  (measured on 2 cores shared with other jobs: 4-30x slower than one thread).
+
+Both ways run **threads over tiles, not inside ops**: on the CPU with n > 1 torch threads the tiles
+run on n worker threads, with torch's intra-op threads and the BLAS libraries' threads set to 1
+while they run (restored afterwards). The ops are small (a 128 x 100 x 300 GEMM, 13k-element gates),
+so intra-op threading would add a barrier to each of ~300 ops per tile, and on shared cores a
+descheduled team thread stalls every barrier (measured on 2 cores shared with other jobs: 4-30x
+slower than one thread).
 
 Shapes: Sub-DSIs (B, D, S, S) float32 on the pack's device, any D >= 1 (odd D gets a zero plane at
 the far end, exactly the conv's padding), any strides (the plane-major arrays of
@@ -31,7 +46,10 @@ members' RAW outputs.
 
 Precision (``precision=``)
 --------------------------
-``"float32"`` (default) is the computation above, bit for bit as before the option existed.
+``"float32"`` (default) is the computation above. The compiled and the torch-op paths differ by
+float32 round-off (another GEMM library, a rational tanh within 3e-7): on 3 windows of
+``synthetic_street`` (the shipped weights, ``F_denser`` pixels, ~40k per ensemble) the depths of the
+two differ by a median of 0, a p99 of 7.6 um and at most 61 um.
 
 ``"bfloat16"`` is opt-in. The conv and the GRU input projections (46 % of the float32 time, and
 GEMMs large enough for bf16 to pay: 4x the float32 GEMM rate here, with AMX) take bfloat16 inputs
@@ -70,15 +88,17 @@ monocular           49 337    2.9 mm   9.3 cm   259 cm    29.9 % (one pixel; the
 sharply than the 3-epoch ones (median 1.6-1.8 mm, p99 4.7-6.4 cm, max 18-35 cm), so rounding moves
 the tail more; on the small 192x144 test street, off the weights' resolution, the medians are
 5.5-15.5 mm. The networks' own error against ground truth on those pixels is a median of 0.2-0.9 m.
-Speed (``benchmarks/bench_derd.py``, Sapphire Rapids with AMX, 2 cores of which another job held
-one): 15.0-15.6k Sub-DSIs/s against 9.3-10.7k in float32 (1.4-1.7x), the 500-pixel two-member map
-79-93 ms against 110-124 ms. The recurrence, float32 in both, is now most of the time, which is
-why bf16 reaches only ~10-15 % of the bf16 matmul peak. On a GPU the same ops run (a torch-op row
-layout instead of the compiled one); untested here for want of a GPU.
+Speed (``benchmarks/bench_derd.py``, Sapphire Rapids with AMX, 2 shared cores): with the torch-op
+float32 forward, bf16 gave 1.4-1.7x. The compiled float32 forward closed most of that gap: the
+bf16 path with its compiled recurrence is 1.0-1.1x compiled float32 (19.7k against 19.4k
+Sub-DSIs/s), because the float32 recurrence, the same in both, is most of the time; bf16 reaches
+~10 % of the bf16 matmul peak. On a GPU the torch ops run (a torch-op row layout instead of the
+compiled one); untested here for want of a GPU.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import weakref
 from collections.abc import Sequence
@@ -90,8 +110,9 @@ import torch
 import torch.nn.functional as F
 
 from core.errors import ConfigError, InputError
+from mapping.derdnet import cpu_forward
 from mapping.derdnet.model import DerdNet
-from mapping.derdnet.workers import worker_pool
+from mapping.derdnet.workers import run_parallel, worker_pool
 
 DEFAULT_TILE = 128  # Sub-DSIs per tile: the fastest on a 2 MB-L2 AVX-512 core (64..256 within ~10 %)
 DEFAULT_TILE_GPU = 16384  # a GPU wants wide GEMMs; its caches do not set the size (untested: no GPU here)
@@ -140,6 +161,7 @@ class _MemberBf16:
     #                       columns the F conv features, then two features that are exactly 1
     w_ih: torch.Tensor  # (F + 2, 3H) bf16: w_ih, then b_i hi, b_i lo (read by those two 1 features)
     exact: _Member  # float32 weights of the recurrence and the dense head
+    recurrent: tuple[np.ndarray, np.ndarray]  # w_hh (H, 3H), b_hn (H,) as numpy, for the compiled recurrence
 
 
 def conv_band_matrices(weight: torch.Tensor, side: int) -> torch.Tensor:
@@ -240,7 +262,9 @@ def _pack_bf16(m: _Member) -> _MemberBf16:
     hi, lo = _bf16_split(m.b_i)
     w_ih[features], w_ih[features + 1] = hi.float(), lo.float()
     bf16 = torch.bfloat16
-    return _MemberBf16(w_conv.to(bf16).contiguous(), w_ih.to(bf16).contiguous(), m)
+    w_hh = torch.cat([m.w_hh_rz, m.w_hh_n], dim=1).cpu().numpy()
+    recurrent = (w_hh, m.b_hn.cpu().numpy())
+    return _MemberBf16(w_conv.to(bf16).contiguous(), w_ih.to(bf16).contiguous(), m, recurrent)
 
 
 class FastDerdNet:
@@ -257,6 +281,9 @@ class FastDerdNet:
             ``DEFAULT_TILE_GPU`` elsewhere.
         precision: ``"float32"`` (default) or ``"bfloat16"``: bf16 conv and GRU input projections
             with a float32 recurrence (see the module docstring for its speed and accuracy).
+        compiled: CPU only: run each float32 tile as one compiled call, and each bfloat16 chunk's
+            recurrence (:mod:`~mapping.derdnet.cpu_forward`), or, False, everything as torch ops
+            (the GPU path; the same function to float32 round-off). None (default): compiled on the CPU.
     """
 
     def __init__(
@@ -266,6 +293,7 @@ class FastDerdNet:
         device: str | torch.device | None = None,
         tile: int | None = None,
         precision: str = "float32",
+        compiled: bool | None = None,
     ) -> None:
         nets = [nets] if isinstance(nets, DerdNet) else list(nets)
         if not nets or any(not isinstance(n, DerdNet) for n in nets):
@@ -282,8 +310,14 @@ class FastDerdNet:
         if tile is None:
             tile = DEFAULT_TILE if self.device.type == "cpu" else DEFAULT_TILE_GPU
         self.tile = tile
+        on_cpu = self.device.type == "cpu"
+        if compiled and not on_cpu:
+            raise ConfigError(f"compiled=True runs on the CPU only, not on {self.device}; use compiled=None")
+        self.compiled = on_cpu if compiled is None else bool(compiled)
         with torch.no_grad():
             self._members = [_pack_cached(n, self.device, self.precision) for n in nets]
+        float32_compiled = self.compiled and self.precision == "float32"
+        self._cpu_weights = _cpu_weights(self._members) if float32_compiled else None
 
     def __len__(self) -> int:
         return len(self._members)
@@ -309,11 +343,16 @@ class FastDerdNet:
         if x.device != self.device:
             raise InputError(f"Sub-DSIs are on {x.device}, the packed network on {self.device}")
         batch = x.shape[0]
-        out = x.new_empty(batch, self.outputs)
         starts = range(0, batch, self.tile)
+        if self._cpu_weights is not None:
+            return self._forward_cpu(x, starts)
+        out = x.new_empty(batch, self.outputs)
 
         if self.precision == "bfloat16":
-            layout, forward = _time_major_bf16, _member_forward_bf16
+            layout = _time_major_bf16
+
+            def forward(m: _MemberBf16, tile: torch.Tensor) -> torch.Tensor:
+                return _member_forward_bf16(m, tile, compiled=self.compiled)
         else:
             layout, forward = _time_major_pairs, _member_forward
 
@@ -329,10 +368,11 @@ class FastDerdNet:
 
         workers = min(torch.get_num_threads(), len(starts)) if self.device.type == "cpu" else 1
         if workers <= 1:
-            for start in starts:
-                run_tile(start)
+            with cpu_forward.single_threaded_blas if self.compiled else contextlib.nullcontext():
+                for start in starts:
+                    run_tile(start)
             return out
-        with _INTRA_OP_LOCK:
+        with _INTRA_OP_LOCK, cpu_forward.single_threaded_blas if self.compiled else contextlib.nullcontext():
             old = torch.get_num_threads()
             torch.set_num_threads(1)
             try:
@@ -340,6 +380,50 @@ class FastDerdNet:
             finally:
                 torch.set_num_threads(old)
         return out
+
+    def _forward_cpu(self, x: torch.Tensor, starts: range) -> torch.Tensor:
+        """The float32 CPU forward: one compiled call per tile (:mod:`~mapping.derdnet.cpu_forward`)."""
+        batch, planes, side = x.shape[0], x.shape[1], self.side
+        x = x.detach()
+        if batch and (x.stride(3) != 1 or x.stride(2) != side):
+            x = x.contiguous()
+        # (b, D, S^2) view without a copy: C-contiguous and plane-major inputs alike
+        planes_px = torch.as_strided(x, (batch, planes, side * side), (*x.stride()[:2], 1)).numpy()
+        out = np.empty((batch, self.outputs), np.float32)
+
+        def run_tile(start: int) -> None:
+            stop = start + self.tile
+            cpu_forward.forward_tile(planes_px[start:stop], *self._cpu_weights, CHUNK_STEPS, out[start:stop])
+
+        with cpu_forward.single_threaded_blas:
+            run_parallel(run_tile, starts, torch.get_num_threads())
+        return torch.from_numpy(out)
+
+
+def _cpu_weights(members: Sequence[_Member]) -> tuple[np.ndarray, ...]:
+    """The members' weights stacked (leading axis M) in the layout of :func:`cpu_forward.forward_tile`."""
+
+    def stack(part) -> np.ndarray:
+        return np.ascontiguousarray(torch.stack([part(m) for m in members]).cpu().numpy())
+
+    pixels, features = members[0].w_prev.shape
+    side = round(pixels**0.5)
+    tap_px = cpu_forward.conv_tap_pixels(side, features // (side - 2) ** 2)
+    bands = stack(lambda m: torch.stack([m.w_prev, m.w_pair[:pixels], m.w_pair[pixels:]]))  # kd = 0, 1, 2
+    tap_w = np.stack([cpu_forward.conv_tap_weights(b, tap_px) for b in bands])
+    return (
+        tap_w,
+        tap_px,
+        stack(lambda m: m.b_conv),
+        stack(lambda m: m.w_ih),
+        stack(lambda m: m.b_i),
+        stack(lambda m: torch.cat([m.w_hh_rz, m.w_hh_n], dim=1)),
+        stack(lambda m: m.b_hn),
+        stack(lambda m: m.w1),
+        stack(lambda m: m.b1),
+        stack(lambda m: m.w2),
+        stack(lambda m: m.b2),
+    )
 
 
 def _time_major_pairs(x: torch.Tensor) -> torch.Tensor:
@@ -508,11 +592,15 @@ def _member_forward(m: _Member, pairs: torch.Tensor, chunk_steps: int = CHUNK_ST
     return _dense_head(m, h)
 
 
-def _member_forward_bf16(m: _MemberBf16, rows3: torch.Tensor, chunk_steps: int = CHUNK_STEPS) -> torch.Tensor:
+def _member_forward_bf16(
+    m: _MemberBf16, rows3: torch.Tensor, chunk_steps: int = CHUNK_STEPS, compiled: bool = False
+) -> torch.Tensor:
     """:func:`_member_forward` with bf16 conv and input-projection GEMMs on :func:`_time_major_bf16` rows.
 
     The GEMMs accumulate in float32 and round their outputs to bfloat16; the gate inputs are
     widened back to float32 for a float32 recurrence (hidden GEMMs, gates, state) and dense head.
+    ``compiled`` (CPU): the recurrence of each chunk is one GIL-free call of
+    :func:`cpu_forward.gru_steps` instead of six torch ops a step.
     """
     steps, b, k = rows3.shape
     e = m.exact
@@ -523,6 +611,8 @@ def _member_forward_bf16(m: _MemberBf16, rows3: torch.Tensor, chunk_steps: int =
     conv.view(torch.int16).clamp_min_(0)
     chunk = min(chunk_steps, steps)
     projected = conv.new_empty(chunk, b, 3 * hidden)
+    if compiled:
+        return _dense_head(e, _compiled_recurrence_bf16(m, conv, projected, steps, b))
     # r z and n in separate float32 buffers: the gate ops then run on contiguous rows
     rz_buffer = rows3.new_empty(chunk, b, 2 * hidden, dtype=torch.float32)
     n_buffer = rows3.new_empty(chunk, b, hidden, dtype=torch.float32)
@@ -538,3 +628,23 @@ def _member_forward_bf16(m: _MemberBf16, rows3: torch.Tensor, chunk_steps: int =
         if t1 < steps:
             h = h.clone()
     return _dense_head(e, h)
+
+
+def _compiled_recurrence_bf16(
+    m: _MemberBf16, conv: torch.Tensor, projected: torch.Tensor, steps: int, b: int
+) -> torch.Tensor:
+    """The float32 GRU state after all steps; each chunk's recurrence is one :func:`cpu_forward.gru_steps`."""
+    e, chunk = m.exact, projected.shape[0]
+    hidden = e.w_hh_n.shape[0]
+    widened = torch.empty(chunk * b, 3 * hidden)
+    h = np.zeros((b, hidden), np.float32)
+    hid = np.empty((b, 3 * hidden), np.float32)
+    no_bias = np.zeros(3 * hidden, np.float32)  # b_i is in the bf16 GEMM already
+    w_hh, b_hn = m.recurrent
+    for t0 in range(0, steps, chunk):
+        n = (min(t0 + chunk, steps) - t0) * b
+        flat = projected.view(chunk * b, 3 * hidden)[:n]
+        torch.mm(conv[t0 * b : t0 * b + n], m.w_ih, out=flat)  # b_i included
+        widened[:n].copy_(flat)
+        cpu_forward.gru_steps(widened[:n].numpy(), no_bias, w_hh, b_hn, h, t0 == 0, hid)
+    return torch.from_numpy(h)

@@ -4,12 +4,13 @@ Per selected pixel: Sub-DSI (flipped near -> far, divided by its max; :mod:`mapp
 -> every network -> mean of the RAW outputs (the reference's ``AveragedNetwork``) -> clip to [0, 1]
 -> ``z = zmin + y (zmax - zmin)`` (normalised LINEAR depth, the checkpoint's range).
 
-The networks run through :class:`~mapping.derdnet.fast_forward.FastDerdNet` (packed weights, GEMM
-conv and GRU; 1.3-1.6x the nn.Module forward on one CPU thread, and it keeps scaling with threads on
-shared cores where the module's intra-op threading collapses) unless ``fast=False`` asks for the
-nn.Module forward; both give the same numbers to float32 round-off. ``precision="bfloat16"`` (fast
-forward only) runs its conv and GRU input projections in bfloat16: 1.4-1.6x the speed, depths
-within a few cm of float32 (figures in :mod:`~mapping.derdnet.fast_forward`); float32 is the default.
+The networks run through :class:`~mapping.derdnet.fast_forward.FastDerdNet` (packed weights; on the
+CPU one compiled, GIL-free call per tile of Sub-DSIs: ~3x the nn.Module forward on 2 cores, and it
+keeps scaling with threads on shared cores where the module's intra-op threading collapses) unless
+``fast=False`` asks for the nn.Module forward; both give the same numbers to float32 round-off.
+``precision="bfloat16"`` (fast forward only) runs its conv and GRU input projections in bfloat16:
+on this CPU now 1.0-1.1x the float32 speed, depths within a few cm of float32 (figures in
+:mod:`~mapping.derdnet.fast_forward`); float32 is the default.
 
 :func:`predict_depth` reads the DSI once for the confidence map and the first batch of Sub-DSIs
 (:func:`~mapping.derdnet.subdsi.confidence_and_sub_dsis`): the same values as the confidence pass

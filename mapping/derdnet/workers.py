@@ -3,7 +3,8 @@
 Work is split over these threads instead of torch's or numba's OpenMP teams: on cores shared with
 other jobs a descheduled team thread stalls every barrier, and an OpenMP team keeps spinning for
 milliseconds after its region, taking a core from whatever runs next. Each thread runs torch with
-one intra-op thread; numba kernels called from them must be ``nogil`` to run in parallel.
+one intra-op thread; numba kernels called from them must be ``nogil`` to run in parallel, and
+those that call BLAS run under :data:`~mapping.derdnet.cpu_forward.single_threaded_blas`.
 """
 
 from __future__ import annotations

@@ -5,9 +5,17 @@ import pytest
 import torch
 from test_derdnet_inference import make_dsi, random_votes
 from test_derdnet_model import MULTI, SINGLE, as_numpy, numpy_forward, official, random_sub_dsis
+from threadpoolctl import ThreadpoolController
 
 from core.errors import ConfigError, InputError
-from mapping.derdnet import DerdNet, DerdNetCheckpoint, DerdNetMetadata, predict_depth, predict_normalised
+from mapping.derdnet import (
+    DerdNet,
+    DerdNetCheckpoint,
+    DerdNetMetadata,
+    cpu_forward,
+    predict_depth,
+    predict_normalised,
+)
 from mapping.derdnet.fast_forward import FastDerdNet, conv_band_matrices
 
 torch.set_num_threads(1)
@@ -31,13 +39,14 @@ def run(fast, x):
     ("radius", "outputs", "num_planes"),
     [(2, 1, 50), (3, 1, 100), (3, 9, 100), (3, 9, 99), (4, 1, 120), (3, 1, 1), (3, 1, 2), (3, 9, 7)],
 )
-def test_fast_forward_matches_numpy_reference(radius, outputs, num_planes):
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch-ops"])
+def test_fast_forward_matches_numpy_reference(radius, outputs, num_planes, compiled):
     net = scaled_net(radius, outputs, radius * 100 + num_planes)
     x = random_sub_dsis(np.random.default_rng(num_planes), 37, num_planes, 2 * radius + 1)
     expected = numpy_forward(as_numpy(net), x)
     assert np.abs(expected).max() > 0.05  # not a trivially zero output
     for tile in (16, 37, 128):  # partial last tile, one exact tile, one tile larger than the batch
-        y = run(FastDerdNet(net, tile=tile), x)
+        y = run(FastDerdNet(net, tile=tile, compiled=compiled), x)
         assert y.shape == (37, outputs) and y.dtype == np.float32
         assert np.max(np.abs(y - expected)) <= 1e-5
 
@@ -51,11 +60,12 @@ def test_fast_forward_of_official_checkpoint_matches_numpy(path):
 
 
 @pytest.mark.parametrize(("outputs", "members"), [(1, 2), (9, 2), (1, 3)])
-def test_ensemble_is_the_mean_of_raw_member_outputs(outputs, members):
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch-ops"])
+def test_ensemble_is_the_mean_of_raw_member_outputs(outputs, members, compiled):
     nets = [scaled_net(3, outputs, 10 + k) for k in range(members)]
     x = random_sub_dsis(np.random.default_rng(3), 40, 100, 7)
     expected = np.mean([numpy_forward(as_numpy(n), x) for n in nets], axis=0)
-    fast = FastDerdNet(nets, tile=16)
+    fast = FastDerdNet(nets, tile=16, compiled=compiled)
     assert len(fast) == members
     assert np.max(np.abs(run(fast, x) - expected)) <= 1e-5
 
@@ -73,6 +83,62 @@ def test_conv_band_matrix_places_each_tap_at_its_pixel():
         for w in range(inner):
             expected[2, h * side + w + 2, 1 * inner * inner + h * inner + w] = 5.0
     assert torch.equal(band, expected)
+
+
+def test_conv_taps_are_the_band_matrix_entries_and_the_compiled_conv_uses_them():
+    weight = torch.randn(4, 1, 3, 3, 3)
+    side, inner = 7, 5
+    bands = conv_band_matrices(weight, side).numpy()
+    pixels = cpu_forward.conv_tap_pixels(side, 4)
+    taps = cpu_forward.conv_tap_weights(bands, pixels)
+    assert pixels.shape == taps.shape == (4 * inner * inner, 27)
+    # feature (c=2, h=1, w=3), tap (kd=1, kh=2, kw=0): pixel (1 + 2, 3 + 0), weight w[2, 0, 1, 2, 0]
+    f, k = 2 * 25 + 1 * 5 + 3, 9 * 1 + 3 * 2 + 0
+    assert pixels[f, k] == 3 * side + 3
+    assert taps[f, k] == weight[2, 0, 1, 2, 0].item()
+    # the 27 taps of a feature are all of its nonzero band entries
+    assert all(np.count_nonzero(bands[:, :, g]) == np.count_nonzero(taps[g]) for g in range(100))
+
+
+def test_compiled_forward_reads_plane_major_sub_dsis_without_a_copy_and_propagates_nan():
+    net = scaled_net(3, 9, 8)
+    x = random_sub_dsis(np.random.default_rng(8), 45, 30, 7)
+    plane_major = np.ascontiguousarray(x.transpose(1, 0, 2, 3)).transpose(1, 0, 2, 3)  # as the gather makes
+    fast = FastDerdNet(net, tile=16)
+    assert fast.compiled
+    np.testing.assert_array_equal(run(fast, plane_major), run(fast, x))
+    x[5, 17, 3, 4] = np.nan  # one bad vote: that Sub-DSI's outputs are NaN, no other one changes
+    for compiled in (True, False):
+        y = run(FastDerdNet(net, tile=16, compiled=compiled), x)
+        assert np.isnan(y[5]).all()
+        np.testing.assert_allclose(np.delete(y, 5, 0), np.delete(run(fast, plane_major), 5, 0), atol=1e-5)
+
+
+def test_compiled_tanh_is_within_3e7_of_tanh_and_keeps_nan():
+    special = [0.0, 1e-30, np.inf, -np.inf, np.nan]
+    x = np.concatenate([np.linspace(-30, 30, 600_001), special]).astype(np.float32)
+    y = np.empty_like(x)
+    cpu_forward.tanh32_array(x, y)
+    finite = np.isfinite(x)
+    assert np.max(np.abs(y[finite] - np.tanh(x[finite].astype(np.float64)))) <= 3e-7
+    np.testing.assert_array_equal(y[:300_001], -y[300_000:600_001][::-1])  # odd
+    assert y[-4] == pytest.approx(1e-30, rel=1e-6) and abs(y[-3] - 1) < 3e-7 and abs(y[-2] + 1) < 3e-7
+    assert np.isnan(y[-1])
+
+
+def test_single_threaded_blas_nests_and_restores_the_thread_counts():
+    blas = ThreadpoolController().select(user_api="blas")
+    before = [lib["num_threads"] for lib in blas.info()]
+    with cpu_forward.single_threaded_blas:
+        with cpu_forward.single_threaded_blas:
+            pass
+        assert all(lib["num_threads"] == 1 for lib in blas.info())  # the inner exit keeps the limit
+    assert [lib["num_threads"] for lib in blas.info()] == before
+
+
+def test_compiled_needs_the_cpu():
+    with pytest.raises(ConfigError, match="compiled=True runs on the CPU only"):
+        FastDerdNet(DerdNet(3, 1), device="meta", compiled=True)
 
 
 def test_threads_run_tiles_in_parallel_with_the_same_result():

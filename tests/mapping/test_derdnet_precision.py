@@ -199,3 +199,23 @@ def test_bfloat16_depth_stays_within_centimetres_of_float32_on_a_real_dsi(street
         for p in PRECISIONS
     ]
     assert np.max(np.abs(normalised[1] - normalised[0])) <= 1.5 / 46  # the same bound, normalised
+
+
+@pytest.mark.parametrize("kind", ["stereo", "multipixel", "monocular"])
+def test_compiled_float32_depth_matches_the_torch_ops_on_a_real_dsi(street_window, kind):
+    # measured on 3 windows of the 640x480 street: median 0, p99 7.6 um, max 61 um
+    dsi = street_window.per_camera["left"] if kind == "monocular" else street_window.fused
+    nets = [load_checkpoint(p).net for p in shipped_checkpoint_paths(kind)]
+    rows, cols = selected_pixels(selection_mask(dsi.votes, pixel_filter("denser", "dsec")), 3)
+    x = extract_sub_dsis(dsi.votes, rows, cols, 3)
+    assert len(x) > 500
+    compiled, ops = (run(FastDerdNet(nets, compiled=c), x) for c in (True, False))
+    assert np.max(np.abs(np.clip(compiled, 0, 1) - np.clip(ops, 0, 1))) * 46 <= 1e-3  # metres
+
+
+def test_bfloat16_compiled_recurrence_matches_the_torch_ops():
+    nets = [scaled_net(3, 9, 95 + k, scale=1.0) for k in range(2)]
+    x = random_sub_dsis(np.random.default_rng(11), 150, 99, 7)
+    compiled = run(FastDerdNet(nets, tile=64, precision="bfloat16"), x)
+    ops = run(FastDerdNet(nets, tile=64, precision="bfloat16", compiled=False), x)
+    assert np.max(np.abs(compiled - ops)) <= 1e-5
