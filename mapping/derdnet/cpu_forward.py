@@ -1,26 +1,33 @@
-"""The float32 DERD-Net forward on the CPU: one compiled, GIL-free call per tile of Sub-DSIs.
+"""The DERD-Net forward on the CPU: one compiled, GIL-free call per tile of Sub-DSIs.
 
-:class:`~mapping.derdnet.fast_forward.FastDerdNet` runs its CPU float32 tiles here. The function is
-the same as the torch-op forward of that module (the GPU path) to float32 round-off; what changes
+:class:`~mapping.derdnet.fast_forward.FastDerdNet` runs its float32 CPU tiles through
+:func:`forward_tile`, and the recurrence of its bfloat16 CPU tiles through :func:`gru_steps`. The
+function is that of the module's torch-op forward (the GPU path) to float32 round-off; what changes
 is who drives the ~300 small steps of a tile:
 
 - **no interpreter between the steps.** The torch-op forward issues six ops per GRU step from
   Python. On two worker threads every op takes the GIL for its dispatch, and the threads queue for
   it: two workers gave 1.36x one worker, where two processes give 2x. Here a tile (every member of
   an ensemble, the dense head too) is one ``nogil`` numba call, so workers scale like processes.
+- **a direct conv** (:func:`_conv_relu`): the planes of a chunk of steps are copied pixel-major
+  with the tile's Sub-DSIs last, so each output feature is 27 multiply-adds vectorised over the
+  Sub-DSIs (the banded GEMM of the torch-op path multiplies 147 per output, most of them zeros).
+  2.5x faster than that GEMM with its row copy.
 - **GEMMs through BLAS** (``np.dot``: scipy's OpenBLAS, single-threaded while the tiles run, see
-  :data:`single_threaded_blas`), as fast as torch's for these shapes; the conv is one GEMM per
-  chunk of steps over rows (plane 2t, plane 2t + 1, plane 2t - 1) copied from the source, so the
-  rows, conv outputs and input projections of a chunk stay in the L2 cache.
+  :data:`single_threaded_blas`), as fast as torch's for these shapes: the input projections of a
+  chunk of steps at once, the hidden projection of every step.
 - **fused gates.** Biases, sigmoids, tanh and the state update of a step are one vectorised pass
-  (4 torch ops before). tanh is a rational minimax approximation (below, |error| <= 3e-7 against
-  float64 tanh, tested), sigmoid(x) = (1 + tanh(x / 2)) / 2. The fast-math flags leave out
-  ``nnan`` / ``ninf``, so NaN inputs give NaN outputs as in torch.
+  (4 torch ops before). tanh is a rational minimax approximation (|error| <= 3e-7 against float64
+  tanh, tested), sigmoid(x) = (1 + tanh(x / 2)) / 2. The fast-math flags leave out ``nnan`` /
+  ``ninf``, so NaN inputs give NaN outputs as in torch.
 
-Layout of a member's weights (float32, C-contiguous, stacked over the members: leading axis M):
-``w_conv`` (3 S^2, F) rows for planes 2t, 2t + 1, 2t - 1 (conv taps kd = 1, 2, 0); ``w_ih`` (F, 3H),
-gates r, z, n as nn.GRU, with ``b_i`` = b_ih + (b_hr, b_hz, 0); ``w_hh`` (H, 3H); ``b_hn`` (H,);
-dense head ``w1`` (H, H), ``w2`` (H, outputs).
+Per tile and core (2048 random Sub-DSIs, D = 100, one thread): conv with its plane copy ~1.1 ms,
+input projections ~3.3 ms, hidden projections ~3.9 ms, gates ~1.6 ms, about 10 ms for 128 Sub-DSIs.
+
+Weights (float32, C-contiguous, stacked over the members: leading axis M): ``tap_w`` (F, 27) and the
+shared ``tap_px`` (F, 27) (:func:`conv_tap_pixels`), ``b_conv`` (F,); ``w_ih`` (F, 3H), gates r, z,
+n as nn.GRU, with ``b_i`` = b_ih + (b_hr, b_hz, 0); ``w_hh`` (H, 3H); ``b_hn`` (H,); dense head
+``w1`` (H, H), ``b1``, ``w2`` (H, outputs), ``b2``.
 """
 
 from __future__ import annotations

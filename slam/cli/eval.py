@@ -94,7 +94,7 @@ def _parser() -> argparse.ArgumentParser:
         "--precision",
         choices=["float32", "bfloat16"],
         default="float32",
-        help="DERD-Net arithmetic (bfloat16: ~1.5x faster on CPUs with AMX, depths change by mm)",
+        help="DERD-Net arithmetic (bfloat16: bf16 conv and input GEMMs, depths change by mm)",
     )
     eval_traj.add_parser(sub)
     eval_run.add_parser(sub)

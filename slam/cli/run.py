@@ -178,7 +178,7 @@ def _parser() -> argparse.ArgumentParser:
         choices=["float32", "bfloat16"],
         default="float32",
         help="DERD-Net arithmetic of the depth comparison and of every keyframe map "
-        "(bfloat16: ~1.5x faster with AMX, mm changes)",
+        "(bfloat16: bf16 conv and input GEMMs, mm changes)",
     )
     parser.add_argument(
         "--map-members",
