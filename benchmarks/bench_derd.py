@@ -18,7 +18,9 @@ All in one run, variants interleaved per repeat (the cores may be shared), media
   single-pixel networks, whole call (confidence map, Sub-DSI gather, networks, depth map), fast vs
   ``fast=False`` vs bfloat16, and with one network (the paper's 1.12 ms for a 500-pixel MVSEC map does
   not say whether it is the ensemble); plus the network share of it (``predict_normalised`` on its
-  500 Sub-DSIs, both precisions).
+  500 Sub-DSIs, both precisions, one network too), and the one-network map given the confidence map
+  that the pixel selection computed (``predict_depth(..., confidence=)``, as the keyframe maps run:
+  the DSI is then read only at the 500 Sub-DSIs, not once more in full).
 
 The fast and module outputs are compared on the benchmark inputs (max |difference|), and so are
 bfloat16 and float32 (``bf16_*``: random networks and votes here; the figures on real DSIs with the
@@ -53,6 +55,7 @@ from mapping.derdnet import (
 )
 from mapping.derdnet.fast_forward import FastDerdNet
 from mapping.derdnet.inference import thread_limit
+from mapping.pixel_selection import confidence_and_argmax
 
 PEAK_SIZE = 2048
 MAP_PIXELS = 500
@@ -119,6 +122,7 @@ def main() -> None:
     ensemble = [checkpoint(DerdNet(3, 1)), checkpoint(DerdNet(3, 1))]
     rows, cols = np.nonzero(mask)
     map_sub = extract_sub_dsis(votes, rows, cols, 3)
+    confidence = confidence_and_argmax(votes)[0]  # as the pixel selection computes it
 
     cases = {
         "peak": lambda: torch.mm(a, b),
@@ -133,9 +137,11 @@ def main() -> None:
         "module_multi": lambda: multi(xm),
         "map_fast": lambda: predict_depth(dsi, mask, ensemble),
         "map_one_net": lambda: predict_depth(dsi, mask, ensemble[:1]),
+        "map_one_net_conf": lambda: predict_depth(dsi, mask, ensemble[:1], confidence=confidence),
         "map_bf16": lambda: predict_depth(dsi, mask, ensemble, precision="bfloat16"),
         "map_module": lambda: predict_depth(dsi, mask, ensemble, fast=False),
         "map_net_fast": lambda: predict_normalised(map_sub, ensemble),
+        "map_net_one": lambda: predict_normalised(map_sub, ensemble[:1]),
         "map_net_bf16": lambda: predict_normalised(map_sub, ensemble, precision="bfloat16"),
     }
     a = torch.randn(PEAK_SIZE, PEAK_SIZE)
@@ -202,7 +208,8 @@ def main() -> None:
         )
     print(
         f"500-px map: {med['map_fast'] * 1e3:.1f} ms float32 ({med['map_one_net'] * 1e3:.1f} ms with one "
-        f"network), {med['map_bf16'] * 1e3:.1f} ms bfloat16 "
+        f"network, {med['map_one_net_conf'] * 1e3:.1f} ms given the selection's confidence, the network "
+        f"alone {med['map_net_one'] * 1e3:.1f} ms), {med['map_bf16'] * 1e3:.1f} ms bfloat16 "
         f"(networks {med['map_net_fast'] * 1e3:.1f} / {med['map_net_bf16'] * 1e3:.1f} ms); bf16 depth "
         f"|diff| max {map_diff_16.max():.3f} m, median {np.median(map_diff_16):.4f} m"
     )
@@ -232,6 +239,8 @@ def main() -> None:
         "ms_500px_map_module": round(med["map_module"] * 1e3, 1),
         "ms_500px_map_one_network": round(med["map_one_net"] * 1e3, 1),
         "ms_500px_map_networks_only": round(med["map_net_fast"] * 1e3, 1),
+        "ms_500px_map_one_network_given_confidence": round(med["map_one_net_conf"] * 1e3, 1),
+        "ms_500px_map_one_network_network_only": round(med["map_net_one"] * 1e3, 1),
         # per CPU-second (all threads): less sensitive to other jobs taking the cores than wall time
         "subdsi_per_cpu_s": round(args.batch / med_cpu["fast_single"]),
         "module_subdsi_per_cpu_s": round(args.module_batch / med_cpu["module_single"]),

@@ -25,7 +25,7 @@ from evaluation.trajectory_metrics import TrajectoryErrors, trajectory_errors
 from geometry.camera import PinholeCamera, UndistortionTable
 from geometry.se3 import exp_se3, inverse, log_se3, transform_points
 from geometry.trajectory import Trajectory
-from mapping import SemiDenseDepth, argmax_depth, pixel_filter
+from mapping import SemiDenseDepth, argmax_depth, confidence_and_argmax, pixel_filter
 from mapping.derdnet import DerdNetCheckpoint, predict_depth, selection_mask
 from mapping.derdnet.fast_forward import check_precision
 from mapping.dsi import Dsi
@@ -110,9 +110,15 @@ def keyframe_depth(
     """Keyframe depth of a DSI: MC-EMVS argmax (``"argmax"``) or DERD-Net at the selected pixels."""
     if map_source == "argmax":
         return argmax_depth(dsi)
-    mask = selection_mask(dsi.votes, pixel_filter(filter_name, dataset))
+    confidence, _ = confidence_and_argmax(dsi.votes)  # one pass over the DSI for selection and depth
+    mask = selection_mask(dsi.votes, pixel_filter(filter_name, dataset), confidence=confidence)
     return predict_depth(
-        dsi, mask, networks.select(derdnet), device=networks.device, precision=networks.precision
+        dsi,
+        mask,
+        networks.select(derdnet),
+        confidence=confidence,
+        device=networks.device,
+        precision=networks.precision,
     )
 
 

@@ -246,6 +246,7 @@ def predict_depth(
     models: DerdNetCheckpoint | str | Path | Sequence[DerdNetCheckpoint | str | Path],
     *,
     multipixel: bool | None = None,
+    confidence: np.ndarray | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
     device: str | torch.device = "cpu",
     num_threads: int | None = None,
@@ -262,6 +263,10 @@ def predict_depth(
         models: one checkpoint (or path) or several: an ensemble, whose raw outputs are averaged.
         multipixel: None follows the models; True needs 9-output models (3x3 neighbourhoods,
             overlaps averaged); False with 9-output models keeps only the centre output.
+        confidence: the DSI's (H, W) float32 confidence map (its max over depth) as the pixel
+            selection computed it (``confidence_and_argmax(dsi.votes)[0]``); given, the DSI is read
+            only at the selected Sub-DSIs instead of once more in full. It must be this DSI's: it
+            scales the Sub-DSIs.
         batch_size: Sub-DSIs per forward pass (memory: batch_size * D * S^2 * 4 bytes).
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
         num_threads: torch / numba threads during the call (None: leave as they are).
@@ -304,8 +309,11 @@ def predict_depth(
     with thread_limit(num_threads):
         rows, cols = selected_pixels(mask, meta.radius)
         y = np.empty((rows.size, meta.outputs), np.float32)
-        # the confidence pass over the whole DSI also gathers the first batch of Sub-DSIs
-        confidence, sub = confidence_and_sub_dsis(votes, rows[:batch_size], cols[:batch_size], meta.radius)
+        # without a confidence map, the pass that computes it over the whole DSI also gathers the first
+        # batch of Sub-DSIs; with one, only the Sub-DSIs are read
+        confidence, sub = confidence_and_sub_dsis(
+            votes, rows[:batch_size], cols[:batch_size], meta.radius, confidence=confidence
+        )
         for start in range(0, rows.size, batch_size):
             stop = start + batch_size
             if start > 0:

@@ -34,7 +34,12 @@ DEFAULT_MARGIN = 3
 
 
 def selection_mask(
-    votes: np.ndarray, pixel_filter: PixelFilter, *, max_confidence: float = 0.0, margin: int = DEFAULT_MARGIN
+    votes: np.ndarray,
+    pixel_filter: PixelFilter,
+    *,
+    max_confidence: float = 0.0,
+    margin: int = DEFAULT_MARGIN,
+    confidence: np.ndarray | None = None,
 ) -> np.ndarray:
     """DERD-Net's pixel selection: adaptive Gaussian threshold of the 8-bit confidence, minus a border.
 
@@ -43,11 +48,16 @@ def selection_mask(
         pixel_filter: block size and C (``pixel_filter("orig" | "denser", dataset)``).
         max_confidence: 8-bit scale pin (0 = per-DSI max), as MC-EMVS / DERD-Net.
         margin: border width [px] without selection (3 in the reference).
+        confidence: the DSI's (H, W) confidence map (``confidence_and_argmax(votes)[0]``) when the
+            caller has it; None computes it (a pass over the whole DSI).
 
     Returns:
         (H, W) bool.
     """
-    confidence, _ = confidence_and_argmax(votes)
+    if confidence is None:
+        confidence, _ = confidence_and_argmax(votes)
+    elif confidence.shape != votes.shape[1:]:
+        raise InputError(f"confidence has shape {confidence.shape}, the DSI's images are {votes.shape[1:]}")
     mask = adaptive_threshold_mask(confidence_to_u8(confidence, max_confidence), pixel_filter)
     return mask & border_mask(confidence.shape, margin)
 

@@ -10,7 +10,7 @@ from test_derdnet_inference import make_dsi, random_votes
 from test_derdnet_model import random_sub_dsis
 
 import mapping.derdnet.fast_forward as ff
-from core.errors import ConfigError
+from core.errors import ConfigError, InputError
 from mapping import pixel_filter
 from mapping.derdnet import (
     DerdNet,
@@ -219,3 +219,26 @@ def test_bfloat16_compiled_recurrence_matches_the_torch_ops():
     compiled = run(FastDerdNet(nets, tile=64, precision="bfloat16"), x)
     ops = run(FastDerdNet(nets, tile=64, precision="bfloat16", compiled=False), x)
     assert np.max(np.abs(compiled - ops)) <= 1e-5
+
+
+def test_predict_depth_with_the_selections_confidence_reads_only_the_sub_dsis():
+    models = [checkpoint(scaled_net(3, 9, 52, scale=1.0))]
+    votes = random_votes((60, 20, 24), seed=5)
+    dsi = make_dsi(votes)
+    confidence, _ = confidence_and_argmax(votes)
+    mask = selection_mask(votes, pixel_filter("denser", "dsec"))
+    np.testing.assert_array_equal(
+        selection_mask(votes, pixel_filter("denser", "dsec"), confidence=confidence), mask
+    )
+    for batch_size in (2048, 7):
+        full = predict_depth(dsi, mask, models, batch_size=batch_size)
+        given = predict_depth(dsi, mask, models, batch_size=batch_size, confidence=confidence)
+        np.testing.assert_array_equal(given.depth_m, full.depth_m)
+        np.testing.assert_array_equal(given.confidence, full.confidence)
+    # the given map is what scales the Sub-DSIs: a map of another DSI gives other depths
+    other = predict_depth(dsi, mask, models, confidence=confidence * 2)
+    assert np.nanmax(np.abs(other.depth_m - full.depth_m)) > 0.01
+    with pytest.raises(InputError, match="confidence"):
+        predict_depth(dsi, mask, models, confidence=confidence[:-1])
+    with pytest.raises(InputError, match="confidence"):
+        selection_mask(votes, pixel_filter("denser", "dsec"), confidence=confidence[:, :-1])
