@@ -51,7 +51,7 @@ float32 round-off (another GEMM library, a rational tanh within 3e-7): on 3 wind
 ``synthetic_street`` (the shipped weights, ``F_denser`` pixels, ~40k per ensemble) the depths of the
 two differ by a median of 0, a p99 of 7.6 um and at most 61 um.
 
-``"bfloat16"`` is opt-in. The conv and the GRU input projections (46 % of the float32 time, and
+``"bfloat16"`` is opt-in. The conv and the GRU input projections (46 % of the torch-op float32 time, and
 GEMMs large enough for bf16 to pay: 4x the float32 GEMM rate here, with AMX) take bfloat16 inputs
 and weights, accumulate in float32 and round their outputs to bfloat16; everything that carries
 state stays float32: the hidden state, the hidden GEMMs, the gate math and the dense head.
@@ -366,12 +366,13 @@ class FastDerdNet:
                     acc.div_(len(self._members))
 
         workers = min(torch.get_num_threads(), len(starts)) if self.device.type == "cpu" else 1
+        blas = cpu_forward.single_threaded_blas if self.compiled else contextlib.nullcontext()
         if workers <= 1:
-            with cpu_forward.single_threaded_blas if self.compiled else contextlib.nullcontext():
+            with blas:
                 for start in starts:
                     run_tile(start)
             return out
-        with _INTRA_OP_LOCK, cpu_forward.single_threaded_blas if self.compiled else contextlib.nullcontext():
+        with _INTRA_OP_LOCK, blas:
             old = torch.get_num_threads()
             torch.set_num_threads(1)
             try:
