@@ -24,6 +24,11 @@ is who drives the ~300 small steps of a tile:
 Per tile and core (2048 random Sub-DSIs, D = 100, one thread): conv with its plane copy ~1.1 ms,
 input projections ~3.3 ms, hidden projections ~3.9 ms, gates ~1.6 ms, about 10 ms for 128 Sub-DSIs.
 
+A Sub-DSI's output does not depend on the tile it runs in, bit for bit (tested). Measured and left
+out: a feature-major recurrence (state (H, b); BLAS runs W_hh (3H, H) x h at 1.5x the rate of the
+(b, H) x (H, 3H) shape here) was 6 % faster per tile, but its outputs changed by 1 ulp with the
+tile's size (its gate pass is vectorised over the Sub-DSIs instead of the features).
+
 Weights (float32, C-contiguous, stacked over the members: leading axis M): ``tap_w`` (F, 27) and the
 shared ``tap_px`` (F, 27) (:func:`conv_tap_pixels`), ``b_conv`` (F,); ``w_ih`` (F, 3H), gates r, z,
 n as nn.GRU, with ``b_i`` = b_ih + (b_hr, b_hz, 0); ``w_hh`` (H, 3H); ``b_hn`` (H,); dense head

@@ -141,6 +141,15 @@ def test_compiled_needs_the_cpu():
         FastDerdNet(DerdNet(3, 1), device="meta", compiled=True)
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch-ops"])
+def test_a_sub_dsis_output_does_not_depend_on_its_tile(compiled):
+    # bit for bit, so a pixel's depth does not change with the batch size or the batch's other pixels
+    net = scaled_net(3, 9, 81, scale=1.0)
+    x = torch.from_numpy(random_sub_dsis(np.random.default_rng(9), 70, 100, 7))
+    one, *others = (FastDerdNet(net, tile=t, compiled=compiled)(x) for t in (16, 70, 128))
+    assert all(torch.equal(one, other) for other in others)
+
+
 def test_threads_run_tiles_in_parallel_with_the_same_result():
     net = scaled_net(3, 9, 5)
     x = torch.from_numpy(random_sub_dsis(np.random.default_rng(4), 70, 100, 7))
