@@ -17,22 +17,25 @@ is who drives the ~300 small steps of a tile:
   :data:`single_threaded_blas`), as fast as torch's for these shapes: the input projections of a
   chunk of steps at once, the hidden projection of every step.
 - **fused gates.** Biases, sigmoids, tanh and the state update of a step are one vectorised pass
-  (4 torch ops before). tanh is a rational minimax approximation (|error| <= 3e-7 against float64
-  tanh, tested), sigmoid(x) = (1 + tanh(x / 2)) / 2. The fast-math flags leave out ``nnan`` /
-  ``ninf``, so NaN inputs give NaN outputs as in torch.
+  (4 torch ops on the torch-op path). tanh is a rational minimax approximation (|error| <= 3e-7
+  against float64 tanh, tested), sigmoid(x) = (1 + tanh(x / 2)) / 2. The fast-math flags leave out
+  ``nnan`` / ``ninf``, so NaN inputs give NaN outputs as in torch.
 
-Per tile and core (2048 random Sub-DSIs, D = 100, one thread): conv with its plane copy ~1.1 ms,
-input projections ~3.3 ms, hidden projections ~3.9 ms, gates ~1.6 ms, about 10 ms for 128 Sub-DSIs.
+The recurrence runs feature-major (features x Sub-DSIs: the state h is (H, b), each hidden GEMM
+W_hh (3H, H) x h): BLAS runs that shape at 1.5x the rate of (b, H) x (H, 3H) here (the tile 3-7 %
+faster than with a row-major recurrence), and the gate pass is vectorised over the Sub-DSIs. Per
+tile and core (128 random Sub-DSIs, D = 100, one thread), about 9 ms: conv with its plane copy
+~1.1 ms, input projections ~3 ms, hidden projections ~2-3 ms, gates ~1.6 ms.
 
-A Sub-DSI's output does not depend on the tile it runs in, bit for bit (tested). Measured and left
-out: a feature-major recurrence (state (H, b); BLAS runs W_hh (3H, H) x h at 1.5x the rate of the
-(b, H) x (H, 3H) shape here) was 6 % faster per tile, but its outputs changed by 1 ulp with the
-tile's size (its gate pass is vectorised over the Sub-DSIs instead of the features).
+A Sub-DSI's output depends on the size of its tile at float32 round-off only (tested, <= 1e-6), not
+bit for bit: BLAS picks its kernels by matrix size (OpenBLAS rounds a (300, 100) x (100, N)
+product's columns differently for N <= 8, say). Same tiles, same bits: the thread count does not
+change a result.
 
 Weights (float32, C-contiguous, stacked over the members: leading axis M): ``tap_w`` (F, 27) and the
-shared ``tap_px`` (F, 27) (:func:`conv_tap_pixels`), ``b_conv`` (F,); ``w_ih`` (F, 3H), gates r, z,
-n as nn.GRU, with ``b_i`` = b_ih + (b_hr, b_hz, 0); ``w_hh`` (H, 3H); ``b_hn`` (H,); dense head
-``w1`` (H, H), ``b1``, ``w2`` (H, outputs), ``b2``.
+shared ``tap_px`` (F, 27) (:func:`conv_tap_pixels`), ``b_conv`` (F,); ``w_ih_t`` (3H, F) and
+``w_hh_t`` (3H, H) in nn.GRU's ``weight`` layout, gates r, z, n, with ``b_i`` = b_ih + (b_hr, b_hz,
+0); ``b_hn`` (H,); dense head ``w1`` (H, H), ``b1``, ``w2`` (H, outputs), ``b2`` in ``x @ W`` layout.
 """
 
 from __future__ import annotations
@@ -178,49 +181,74 @@ def _add_bias_relu(a, bias) -> None:
 
 
 @numba.njit(nogil=True, fastmath=FAST_MATH, error_model="numpy", cache=True)
-def _gru_update(g, hid, b_i, b_hn, h, first) -> None:
-    """One GRU step in place on h (b, H) from input projections g (b, 3H) and hid = h W_hh (b, 3H).
+def _gru_update(g, col0, hid, b_i, b_hn, h, first) -> None:
+    """One GRU step in place on the feature-major state h (H, b).
 
+    g: (3H, n) input projections, this step's in columns col0 .. col0 + b; hid = W_hh h (3H, b).
     ``first``: h is 0, so hid is 0 and is not read. nn.GRU's equations: r = s(g_r + b_r + hid_r),
     z = s(g_z + b_z + hid_z), n = tanh(g_n + b_in + r (hid_n + b_hn)), h' = n + z (h - n).
     """
-    b, hidden = h.shape
-    for i in range(b):
-        gr, gz, gn = g[i, :hidden], g[i, hidden : 2 * hidden], g[i, 2 * hidden :]
-        br, bz, bn = b_i[:hidden], b_i[hidden : 2 * hidden], b_i[2 * hidden :]
-        hi = h[i]
+    hidden, b = h.shape
+    for j in range(hidden):
+        gr, gz = g[j, col0 : col0 + b], g[hidden + j, col0 : col0 + b]
+        gn = g[2 * hidden + j, col0 : col0 + b]
+        br, bz, bn, bhn = b_i[j], b_i[hidden + j], b_i[2 * hidden + j], b_hn[j]
+        hj = h[j]
         if first:
-            for j in range(hidden):
-                r = _sigmoid(gr[j] + br[j])
-                z = _sigmoid(gz[j] + bz[j])
-                n = tanh32(gn[j] + bn[j] + r * b_hn[j])
-                hi[j] = n - z * n
+            for i in range(b):
+                r = _sigmoid(gr[i] + br)
+                z = _sigmoid(gz[i] + bz)
+                n = tanh32(gn[i] + bn + r * bhn)
+                hj[i] = n - z * n
         else:
-            hr, hz, hn = hid[i, :hidden], hid[i, hidden : 2 * hidden], hid[i, 2 * hidden :]
-            for j in range(hidden):
-                r = _sigmoid(gr[j] + br[j] + hr[j])
-                z = _sigmoid(gz[j] + bz[j] + hz[j])
-                n = tanh32(gn[j] + bn[j] + r * (hn[j] + b_hn[j]))
-                hi[j] = n + z * (hi[j] - n)
+            hr, hz, hn = hid[j], hid[hidden + j], hid[2 * hidden + j]
+            for i in range(b):
+                r = _sigmoid(gr[i] + br + hr[i])
+                z = _sigmoid(gz[i] + bz + hz[i])
+                n = tanh32(gn[i] + bn + r * (hn[i] + bhn))
+                hj[i] = n + z * (hj[i] - n)
 
 
 @numba.njit(nogil=True, fastmath=FAST_MATH, error_model="numpy", cache=True)
-def gru_steps(proj, b_i, w_hh, b_hn, h, from_zero, hid) -> None:
-    """GRU steps in place on h (b, H) over input projections ``proj`` (c b, 3H): rows s b + i, step s.
+def gru_steps(proj_fm, b_i, w_hh_t, b_hn, h, from_zero, hid) -> None:
+    """GRU steps in place on the feature-major state h (H, b) over input projections ``proj_fm``.
 
-    ``from_zero``: h is 0 before the first of these steps (no hidden GEMM for it). ``hid``: (b, 3H)
+    proj_fm: (3H, c b), column s b + i = step s of Sub-DSI i. w_hh_t: (3H, H), nn.GRU's weight_hh.
+    ``from_zero``: h is 0 before the first of these steps (no hidden GEMM for it). ``hid``: (3H, b)
     scratch. One hidden GEMM (BLAS) and one fused gate pass per step.
     """
-    b = h.shape[0]
-    for s in range(proj.shape[0] // b):
+    b = h.shape[1]
+    for s in range(proj_fm.shape[1] // b):
         first = from_zero and s == 0
         if not first:
-            np.dot(h, w_hh, hid)
-        _gru_update(proj[s * b : (s + 1) * b], hid, b_i, b_hn, h, first)
+            np.dot(w_hh_t, h, hid)
+        _gru_update(proj_fm, s * b, hid, b_i, b_hn, h, first)
 
 
 @numba.njit(nogil=True, fastmath=FAST_MATH, error_model="numpy", cache=True)
-def forward_tile(x, tap_w, tap_px, b_conv, w_ih, b_i, w_hh, b_hn, w1, b1, w2, b2, chunk_steps, out) -> None:
+def dense_head(h_fm, w1, b1, w2, b2, out, add) -> None:
+    """out (b, outputs) = (or += when ``add``) relu(h W1 + b1) W2 + b2 for the feature-major state h (H, b).
+
+    w1 (H, H) and w2 (H, outputs) in ``x @ W`` layout, as the torch-op path: h is transposed to rows
+    (b, H) once, then two small GEMMs.
+    """
+    hidden, b = h_fm.shape
+    h = np.ascontiguousarray(h_fm.T)
+    dense = np.empty((b, hidden), np.float32)
+    np.dot(h, w1, dense)
+    _add_bias_relu(dense, b1)
+    head = np.empty(out.shape, np.float32)
+    np.dot(dense, w2, head)
+    for i in range(b):
+        for j in range(out.shape[1]):
+            v = head[i, j] + b2[j]
+            out[i, j] = out[i, j] + v if add else v
+
+
+@numba.njit(nogil=True, fastmath=FAST_MATH, error_model="numpy", cache=True)
+def forward_tile(
+    x, tap_w, tap_px, b_conv, w_ih_t, b_i, w_hh_t, b_hn, w1, b1, w2, b2, chunk_steps, out
+) -> None:
     """Mean raw output of M members on one tile of Sub-DSIs.
 
     Args:
@@ -232,35 +260,28 @@ def forward_tile(x, tap_w, tap_px, b_conv, w_ih, b_i, w_hh, b_hn, w1, b1, w2, b2
     """
     b, d, p = x.shape
     members, features, _ = tap_w.shape
-    hidden = w_hh.shape[1]
+    hidden = w_hh_t.shape[2]
     steps = (d + 1) // 2
     chunk = min(chunk_steps, steps)
     planes = np.empty((2 * chunk + 1, p, b), np.float32)
     conv_fm = np.empty((features, chunk * b), np.float32)
-    proj = np.empty((chunk * b, 3 * hidden), np.float32)
-    hid = np.empty((b, 3 * hidden), np.float32)  # h W_hh of a step
-    h = np.zeros((members, b, hidden), np.float32)
+    proj_fm = np.empty((3 * hidden, chunk * b), np.float32)
+    hid = np.empty((3 * hidden, b), np.float32)  # W_hh h of a step
+    h = np.zeros((members, hidden, b), np.float32)  # feature-major states
     for t0 in range(0, steps, chunk):
         c = min(chunk, steps - t0)
         n = c * b
-        if c < chunk:  # the last, shorter chunk: its transpose must be one contiguous matrix
+        if c < chunk:  # the last, shorter chunk: GEMM operands must be whole contiguous matrices
             conv_fm = np.empty((features, n), np.float32)
+            proj_fm = np.empty((3 * hidden, n), np.float32)
         _planes_pixel_major(x, 2 * t0 - 1, planes[: 2 * c + 1])  # planes 2 t0 - 1 ... 2 (t0 + c) - 1
         for m in range(members):
             for s in range(c):
                 _conv_relu(planes, 2 * s, tap_w[m], tap_px, b_conv[m], conv_fm, s * b)
-            np.dot(conv_fm.T, w_ih[m], proj[:n])  # rows s b + i: step t0 + s of Sub-DSI i
-            gru_steps(proj[:n], b_i[m], w_hh[m], b_hn[m], h[m], t0 == 0, hid)
-    out[:] = _ZERO
-    dense = np.empty((b, hidden), np.float32)
-    head = np.empty(out.shape, np.float32)
+            np.dot(w_ih_t[m], conv_fm, proj_fm)  # column s b + i: step t0 + s of Sub-DSI i
+            gru_steps(proj_fm, b_i[m], w_hh_t[m], b_hn[m], h[m], t0 == 0, hid)
     for m in range(members):
-        np.dot(h[m], w1[m], dense)
-        _add_bias_relu(dense, b1[m])
-        np.dot(dense, w2[m], head)
-        for i in range(b):
-            for j in range(out.shape[1]):
-                out[i, j] += head[i, j] + b2[m, j]
+        dense_head(h[m], w1[m], b1[m], w2[m], b2[m], out, m > 0)
     if members > 1:
         scale = np.float32(1.0 / members)
         for i in range(b):

@@ -160,7 +160,7 @@ class _MemberBf16:
     #                       columns the F conv features, then two features that are exactly 1
     w_ih: torch.Tensor  # (F + 2, 3H) bf16: w_ih, then b_i hi, b_i lo (read by those two 1 features)
     exact: _Member  # float32 weights of the recurrence and the dense head
-    recurrent: tuple[np.ndarray, np.ndarray]  # w_hh (H, 3H), b_hn (H,) as numpy, for the compiled recurrence
+    recurrent: tuple[np.ndarray, np.ndarray]  # W_hh (3H, H), b_hn (H,) as numpy, for the compiled recurrence
 
 
 def conv_band_matrices(weight: torch.Tensor, side: int) -> torch.Tensor:
@@ -261,8 +261,8 @@ def _pack_bf16(m: _Member) -> _MemberBf16:
     hi, lo = _bf16_split(m.b_i)
     w_ih[features], w_ih[features + 1] = hi.float(), lo.float()
     bf16 = torch.bfloat16
-    w_hh = torch.cat([m.w_hh_rz, m.w_hh_n], dim=1).cpu().numpy()
-    recurrent = (w_hh, m.b_hn.cpu().numpy())
+    w_hh_t = torch.cat([m.w_hh_rz, m.w_hh_n], dim=1).t().contiguous().cpu().numpy()
+    recurrent = (w_hh_t, m.b_hn.cpu().numpy())
     return _MemberBf16(w_conv.to(bf16).contiguous(), w_ih.to(bf16).contiguous(), m, recurrent)
 
 
@@ -411,13 +411,13 @@ def _cpu_weights(members: Sequence[_Member]) -> tuple[np.ndarray, ...]:
     tap_px = cpu_forward.conv_tap_pixels(side, features // (side - 2) ** 2)
     bands = stack(lambda m: torch.stack([m.w_prev, m.w_pair[:pixels], m.w_pair[pixels:]]))  # kd = 0, 1, 2
     tap_w = np.stack([cpu_forward.conv_tap_weights(b, tap_px) for b in bands])
-    return (
+    return (  # the recurrence runs feature-major (features x Sub-DSIs): W_ih and W_hh as nn.GRU's
         tap_w,
         tap_px,
         stack(lambda m: m.b_conv),
-        stack(lambda m: m.w_ih),
+        stack(lambda m: m.w_ih.t()),
         stack(lambda m: m.b_i),
-        stack(lambda m: torch.cat([m.w_hh_rz, m.w_hh_n], dim=1)),
+        stack(lambda m: torch.cat([m.w_hh_rz, m.w_hh_n], dim=1).t()),
         stack(lambda m: m.b_hn),
         stack(lambda m: m.w1),
         stack(lambda m: m.b1),
@@ -610,9 +610,9 @@ def _member_forward_bf16(
     # is +0.0 (5x faster than bfloat16 relu_ on the CPU)
     conv.view(torch.int16).clamp_min_(0)
     chunk = min(chunk_steps, steps)
-    projected = conv.new_empty(chunk, b, 3 * hidden)
     if compiled:
-        return _dense_head(e, _compiled_recurrence_bf16(m, conv, projected, steps, b))
+        return _dense_head(e, _compiled_recurrence_bf16(m, conv, steps, b, chunk))
+    projected = conv.new_empty(chunk, b, 3 * hidden)
     # r z and n in separate float32 buffers: the gate ops then run on contiguous rows
     rz_buffer = rows3.new_empty(chunk, b, 2 * hidden, dtype=torch.float32)
     n_buffer = rows3.new_empty(chunk, b, hidden, dtype=torch.float32)
@@ -631,20 +631,25 @@ def _member_forward_bf16(
 
 
 def _compiled_recurrence_bf16(
-    m: _MemberBf16, conv: torch.Tensor, projected: torch.Tensor, steps: int, b: int
+    m: _MemberBf16, conv: torch.Tensor, steps: int, b: int, chunk: int
 ) -> torch.Tensor:
-    """The float32 GRU state after all steps; each chunk's recurrence is one :func:`cpu_forward.gru_steps`."""
-    e, chunk = m.exact, projected.shape[0]
-    hidden = e.w_hh_n.shape[0]
-    widened = torch.empty(chunk * b, 3 * hidden)
-    h = np.zeros((b, hidden), np.float32)
-    hid = np.empty((b, 3 * hidden), np.float32)
+    """The float32 GRU state (b, H) after all steps, each chunk's recurrence one compiled call.
+
+    The chunk's bf16 input projections are computed feature-major, (3H, c b) = W_ih^T conv^T, and
+    widened to float32 for the kernel's feature-major recurrence.
+    """
+    hidden = m.exact.w_hh_n.shape[0]
+    projected = torch.empty(3 * hidden, chunk * b, dtype=torch.bfloat16)
+    widened = torch.empty(3 * hidden, chunk * b)
+    h = np.zeros((hidden, b), np.float32)
+    hid = np.empty((3 * hidden, b), np.float32)
     no_bias = np.zeros(3 * hidden, np.float32)  # b_i is in the bf16 GEMM already
-    w_hh, b_hn = m.recurrent
+    w_hh_t, b_hn = m.recurrent
     for t0 in range(0, steps, chunk):
         n = (min(t0 + chunk, steps) - t0) * b
-        flat = projected.view(chunk * b, 3 * hidden)[:n]
-        torch.mm(conv[t0 * b : t0 * b + n], m.w_ih, out=flat)  # b_i included
-        widened[:n].copy_(flat)
-        cpu_forward.gru_steps(widened[:n].numpy(), no_bias, w_hh, b_hn, h, t0 == 0, hid)
-    return torch.from_numpy(h)
+        if n < chunk * b:  # the last, shorter chunk: whole contiguous matrices
+            projected, widened = projected[:, :n].contiguous(), widened[:, :n].contiguous()
+        torch.mm(m.w_ih.t(), conv[t0 * b : t0 * b + n].t(), out=projected)  # b_i included
+        widened.copy_(projected)
+        cpu_forward.gru_steps(widened.numpy(), no_bias, w_hh_t, b_hn, h, t0 == 0, hid)
+    return torch.from_numpy(np.ascontiguousarray(h.T))

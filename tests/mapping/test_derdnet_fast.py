@@ -142,12 +142,12 @@ def test_compiled_needs_the_cpu():
 
 
 @pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "torch-ops"])
-def test_a_sub_dsis_output_does_not_depend_on_its_tile(compiled):
-    # bit for bit, so a pixel's depth does not change with the batch size or the batch's other pixels
+def test_a_sub_dsis_output_depends_on_its_tile_only_by_round_off(compiled):
+    # BLAS picks kernels by matrix size, so bits may differ between tile sizes; values may not
     net = scaled_net(3, 9, 81, scale=1.0)
     x = torch.from_numpy(random_sub_dsis(np.random.default_rng(9), 70, 100, 7))
-    one, *others = (FastDerdNet(net, tile=t, compiled=compiled)(x) for t in (16, 70, 128))
-    assert all(torch.equal(one, other) for other in others)
+    one, *others = (FastDerdNet(net, tile=t, compiled=compiled)(x) for t in (1, 16, 70, 128))
+    assert all(torch.max(torch.abs(one - other)) <= 1e-6 for other in others)
 
 
 def test_threads_run_tiles_in_parallel_with_the_same_result():

@@ -136,7 +136,8 @@ def test_bfloat16_threads_tiles_and_packing_cache():
     finally:
         torch.set_num_threads(old)
     assert torch.equal(one, two)
-    assert torch.equal(FastDerdNet(net, tile=70, precision="bfloat16")(x), one)  # tiles are independent
+    # another tile size: the same values to round-off (BLAS picks kernels by matrix size)
+    assert torch.max(torch.abs(FastDerdNet(net, tile=70, precision="bfloat16")(x) - one)) <= 1e-6
     with torch.no_grad():
         net.dense_output[3].bias.add_(1.0)  # the cached bf16 pack must follow the update
     np.testing.assert_allclose(FastDerdNet(net, tile=16, precision="bfloat16")(x), one + 1.0, atol=1e-5)
