@@ -648,7 +648,8 @@ def _compiled_recurrence_bf16(
     for t0 in range(0, steps, chunk):
         n = (min(t0 + chunk, steps) - t0) * b
         if n < chunk * b:  # the last, shorter chunk: whole contiguous matrices
-            projected, widened = projected[:, :n].contiguous(), widened[:, :n].contiguous()
+            projected = torch.empty(3 * hidden, n, dtype=torch.bfloat16)
+            widened = torch.empty(3 * hidden, n)
         torch.mm(m.w_ih.t(), conv[t0 * b : t0 * b + n].t(), out=projected)  # b_i included
         widened.copy_(projected)
         cpu_forward.gru_steps(widened.numpy(), no_bias, w_hh_t, b_hn, h, t0 == 0, hid)
