@@ -89,7 +89,7 @@ sharply than the 3-epoch ones (median 1.6-1.8 mm, p99 4.7-6.4 cm, max 18-35 cm),
 the tail more; on the small 192x144 test street, off the weights' resolution, the medians are
 5.5-15.5 mm. The networks' own error against ground truth on those pixels is a median of 0.2-0.9 m.
 Speed (``benchmarks/bench_derd.py``, Sapphire Rapids with AMX, 2 shared cores): on the torch-op
-path bf16 is 1.4-1.7x float32; on the compiled CPU path 1.0-1.1x (19.7k against 19.4k Sub-DSIs/s),
+path bf16 is 1.4-1.7x float32; on the compiled CPU path 1.0-1.2x (23.5k against 20-24k Sub-DSIs/s),
 because the float32 recurrence, the same in both, is most of the time; bf16 reaches ~10 % of the
 bf16 matmul peak. On a GPU the torch ops run (a torch-op row layout instead of the
 compiled one); untested here for want of a GPU.

@@ -9,7 +9,7 @@ CPU one compiled, GIL-free call per tile of Sub-DSIs: ~3x the nn.Module forward 
 keeps scaling with threads on shared cores where the module's intra-op threading collapses) unless
 ``fast=False`` asks for the nn.Module forward; both give the same numbers to float32 round-off.
 ``precision="bfloat16"`` (fast forward only) runs its conv and GRU input projections in bfloat16:
-on this CPU now 1.0-1.1x the float32 speed, depths within a few cm of float32 (figures in
+on this CPU 1.0-1.2x the float32 speed, depths within a few cm of float32 (figures in
 :mod:`~mapping.derdnet.fast_forward`); float32 is the default.
 
 :func:`predict_depth` reads the DSI once for the confidence map and the first batch of Sub-DSIs
