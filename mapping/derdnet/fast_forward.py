@@ -241,6 +241,11 @@ def _pack(net: DerdNet, device: torch.device) -> _Member:
     )
 
 
+def _w_hh_t(m: _Member) -> torch.Tensor:
+    """(3H, H) hidden weights of gates r, z, n in nn.GRU's ``weight_hh`` layout (the compiled kernels')."""
+    return torch.cat([m.w_hh_rz, m.w_hh_n], dim=1).t()
+
+
 def _bf16_split(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(hi, lo) bfloat16 with hi + lo = t to ~2^-16 relative (lo: the rounding remainder of hi)."""
     hi = t.to(torch.bfloat16)
@@ -261,8 +266,7 @@ def _pack_bf16(m: _Member) -> _MemberBf16:
     hi, lo = _bf16_split(m.b_i)
     w_ih[features], w_ih[features + 1] = hi.float(), lo.float()
     bf16 = torch.bfloat16
-    w_hh_t = torch.cat([m.w_hh_rz, m.w_hh_n], dim=1).t().contiguous().cpu().numpy()
-    recurrent = (w_hh_t, m.b_hn.cpu().numpy())
+    recurrent = (_w_hh_t(m).contiguous().cpu().numpy(), m.b_hn.cpu().numpy())
     return _MemberBf16(w_conv.to(bf16).contiguous(), w_ih.to(bf16).contiguous(), m, recurrent)
 
 
@@ -417,7 +421,7 @@ def _cpu_weights(members: Sequence[_Member]) -> tuple[np.ndarray, ...]:
         stack(lambda m: m.b_conv),
         stack(lambda m: m.w_ih.t()),
         stack(lambda m: m.b_i),
-        stack(lambda m: torch.cat([m.w_hh_rz, m.w_hh_n], dim=1).t()),
+        stack(_w_hh_t),
         stack(lambda m: m.b_hn),
         stack(lambda m: m.w1),
         stack(lambda m: m.b1),
