@@ -20,7 +20,9 @@ All in one run, variants interleaved per repeat (the cores may be shared), media
   not say whether it is the ensemble); plus the network share of it (``predict_normalised`` on its
   500 Sub-DSIs, both precisions, one network too), and the one-network map given the confidence map
   that the pixel selection computed (``predict_depth(..., confidence=)``, as the keyframe maps run:
-  the DSI is then read only at the 500 Sub-DSIs, not once more in full).
+  the DSI is then read only at the 500 Sub-DSIs, not once more in full);
+* the same one-network map from an MVSEC-size DSI (346x260x``--planes``), where the paper timed its
+  1.12 ms (its pixel selection, 0.2 ms, apart: the given-confidence case).
 
 The fast and module outputs are compared on the benchmark inputs (max |difference|), and so are
 bfloat16 and float32 (``bf16_*``: random networks and votes here; the figures on real DSIs with the
@@ -86,6 +88,16 @@ def random_sub_dsis(rng: np.random.Generator, n: int, planes: int, side: int = 7
     return x / x.reshape(n, -1).max(axis=1)[:, None, None, None]
 
 
+def map_case(rng: np.random.Generator, planes: int, width: int, height: int) -> tuple[Dsi, np.ndarray]:
+    """A DSI of random ray densities and a mask of 500 distinct pixels at least 3 px inside."""
+    votes = (rng.random((planes, height, width), dtype=np.float32) ** 4) * 10
+    camera = PinholeCamera(500.0, 500.0, width / 2, height / 2, (width, height))
+    mask = np.zeros((height, width), bool)
+    flat = rng.choice((height - 6) * (width - 6), MAP_PIXELS, replace=False)
+    mask[3 + flat // (width - 6), 3 + flat % (width - 6)] = True
+    return Dsi(votes, DsiGrid(camera, DepthPlanes(4.0, 50.0, planes), np.eye(4))), mask
+
+
 def checkpoint(net: DerdNet) -> DerdNetCheckpoint:
     meta = DerdNetMetadata(net.radius, net.outputs, zmin_m=4.0, zmax_m=50.0, spacing="inverse")
     return DerdNetCheckpoint(net.eval(), meta, "random")
@@ -109,20 +121,15 @@ def main() -> None:
     x = torch.from_numpy(random_sub_dsis(rng, args.batch, args.planes))
     xm = x[: args.module_batch].clone()
 
-    # the 500-pixel map: random ray densities, 500 distinct pixels at least 3 px inside
-    h, w = 480, 640
-    votes = (rng.random((args.planes, h, w), dtype=np.float32) ** 4) * 10
-    grid = DsiGrid(
-        PinholeCamera(500.0, 500.0, w / 2, h / 2, (w, h)), DepthPlanes(4.0, 50.0, args.planes), np.eye(4)
-    )
-    dsi = Dsi(votes, grid)
-    mask = np.zeros((h, w), bool)
-    flat = rng.choice((h - 6) * (w - 6), MAP_PIXELS, replace=False)
-    mask[3 + flat // (w - 6), 3 + flat % (w - 6)] = True
+    # the 500-pixel maps: DSEC-size (640x480) and MVSEC-size (346x260, the paper's timing) DSIs
+    dsi, mask = map_case(rng, args.planes, 640, 480)
+    votes = dsi.votes
+    mvsec_dsi, mvsec_mask = map_case(rng, args.planes, 346, 260)
     ensemble = [checkpoint(DerdNet(3, 1)), checkpoint(DerdNet(3, 1))]
     rows, cols = np.nonzero(mask)
     map_sub = extract_sub_dsis(votes, rows, cols, 3)
     confidence = confidence_and_argmax(votes)[0]  # as the pixel selection computes it
+    mvsec_confidence = confidence_and_argmax(mvsec_dsi.votes)[0]
 
     cases = {
         "peak": lambda: torch.mm(a, b),
@@ -138,6 +145,10 @@ def main() -> None:
         "map_fast": lambda: predict_depth(dsi, mask, ensemble),
         "map_one_net": lambda: predict_depth(dsi, mask, ensemble[:1]),
         "map_one_net_conf": lambda: predict_depth(dsi, mask, ensemble[:1], confidence=confidence),
+        "mvsec_one_net": lambda: predict_depth(mvsec_dsi, mvsec_mask, ensemble[:1]),
+        "mvsec_one_net_conf": lambda: predict_depth(
+            mvsec_dsi, mvsec_mask, ensemble[:1], confidence=mvsec_confidence
+        ),
         "map_bf16": lambda: predict_depth(dsi, mask, ensemble, precision="bfloat16"),
         "map_module": lambda: predict_depth(dsi, mask, ensemble, fast=False),
         "map_net_fast": lambda: predict_normalised(map_sub, ensemble),
@@ -213,6 +224,11 @@ def main() -> None:
         f"(networks {med['map_net_fast'] * 1e3:.1f} / {med['map_net_bf16'] * 1e3:.1f} ms); bf16 depth "
         f"|diff| max {map_diff_16.max():.3f} m, median {np.median(map_diff_16):.4f} m"
     )
+    print(
+        f"500-px map from an MVSEC-size DSI (346x260), one network: {med['mvsec_one_net'] * 1e3:.1f} ms, "
+        f"{med['mvsec_one_net_conf'] * 1e3:.1f} ms given the selection's confidence (the paper: 1.12 ms "
+        "on an RTX A6000, pixel selection timed apart)"
+    )
     result = {
         "threads": args.threads,
         "planes": args.planes,
@@ -241,6 +257,8 @@ def main() -> None:
         "ms_500px_map_networks_only": round(med["map_net_fast"] * 1e3, 1),
         "ms_500px_map_one_network_given_confidence": round(med["map_one_net_conf"] * 1e3, 1),
         "ms_500px_map_one_network_network_only": round(med["map_net_one"] * 1e3, 1),
+        "ms_500px_map_mvsec_size_one_network": round(med["mvsec_one_net"] * 1e3, 1),
+        "ms_500px_map_mvsec_size_one_network_given_confidence": round(med["mvsec_one_net_conf"] * 1e3, 1),
         # per CPU-second (all threads): less sensitive to other jobs taking the cores than wall time
         "subdsi_per_cpu_s": round(args.batch / med_cpu["fast_single"]),
         "module_subdsi_per_cpu_s": round(args.module_batch / med_cpu["module_single"]),

@@ -23,7 +23,7 @@ import logging
 import time
 from collections.abc import Callable
 from collections.abc import Sequence as SequenceOf
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -36,6 +36,7 @@ from evaluation.trajectory_metrics import TrajectoryErrors
 from geometry.trajectory import Trajectory
 from mapping import SemiDenseDepth
 from mapping.derdnet import DerdNetCheckpoint
+from mapping.derdnet.workers import one_torch_thread_executor
 from mapping.dsi import Dsi
 from mapping.local_map import Keyframe, LocalMap
 from sequences.sequence import Sequence
@@ -295,7 +296,9 @@ def run_online(
         log.warning(
             "numba's workqueue threading layer cannot map in parallel: mapping sequentially (same poses)"
         )
-    mapper = ThreadPoolExecutor(1, thread_name_prefix="mapping") if parallel else None
+    # the mapping thread runs DERD-Net's forward on one worker: with two, mapping and the whole loop ran
+    # slower (benchmarks/bench_online.py); its numba kernels keep their threads
+    mapper = one_torch_thread_executor(1, "mapping") if parallel else None
     try:
         windows = candidates[1:].tolist()
         for index, t_ref in enumerate(tqdm(windows, desc="online SLAM", unit="window", disable=not progress)):

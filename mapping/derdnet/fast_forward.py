@@ -320,7 +320,7 @@ class FastDerdNet:
         with torch.no_grad():
             self._members = [_pack_cached(n, self.device, self.precision) for n in nets]
         float32_compiled = self.compiled and self.precision == "float32"
-        self._cpu_weights = _cpu_weights(self._members) if float32_compiled else None
+        self._cpu_weights = _cpu_weights_cached(self._members) if float32_compiled else None
 
     def __len__(self) -> int:
         return len(self._members)
@@ -402,6 +402,24 @@ class FastDerdNet:
         with cpu_forward.single_threaded_blas:
             run_parallel(run_tile, starts, torch.get_num_threads())
         return torch.from_numpy(out)
+
+
+_CPU_WEIGHTS: dict[tuple[int, ...], tuple[tuple[_Member, ...], tuple[np.ndarray, ...]]] = {}
+_CPU_WEIGHTS_LOCK = threading.Lock()
+CPU_WEIGHTS_KEPT = 8  # ensembles whose stacked weights are kept (~0.5 MB a member)
+
+
+def _cpu_weights_cached(members: Sequence[_Member]) -> tuple[np.ndarray, ...]:
+    """:func:`_cpu_weights`, reused for the same packed members (the same objects while the nets'
+    weights are unchanged, :func:`_pack_cached`): stacking costs ~0.8 ms, a 500-pixel map ~25 ms."""
+    key = tuple(id(m) for m in members)  # the entry holds the members, so their ids stay theirs
+    with _CPU_WEIGHTS_LOCK:
+        hit = _CPU_WEIGHTS.get(key)
+        if hit is None:
+            if len(_CPU_WEIGHTS) >= CPU_WEIGHTS_KEPT:
+                del _CPU_WEIGHTS[next(iter(_CPU_WEIGHTS))]  # the oldest
+            hit = _CPU_WEIGHTS[key] = (tuple(members), _cpu_weights(members))
+        return hit[1]
 
 
 def _cpu_weights(members: Sequence[_Member]) -> tuple[np.ndarray, ...]:

@@ -325,6 +325,8 @@ def predict_depth(
     if multipixel:
         depth = merge_neighbourhoods(rows, cols, z, confidence.shape)
     else:
-        depth = np.full(confidence.shape, np.nan)
+        depth = np.full(confidence.shape, np.nan, np.float32)
         depth[rows, cols] = z[:, CENTRE] if meta.multipixel else z[:, 0]
-    return SemiDenseDepth(depth.astype(np.float32), confidence, dsi.grid.camera, dsi.grid.T_world_rv)
+    return SemiDenseDepth(
+        depth.astype(np.float32, copy=False), confidence, dsi.grid.camera, dsi.grid.T_world_rv
+    )

@@ -74,6 +74,28 @@ def selected_pixels(mask: np.ndarray, radius: int = DEFAULT_RADIUS) -> tuple[np.
 
 
 PARALLEL_MIN = 256  # fewer Sub-DSIs are gathered on one thread: a parallel launch costs more than it saves
+RELEASED_SIDE = 2 * DEFAULT_RADIUS + 1  # the window side the gather kernels unroll (7)
+
+
+@numba.njit(nogil=True, inline="always")
+def _copy_block(plane, r0, c0, side, scale, block) -> None:
+    """``block[i, j] = plane[r0 + i, c0 + j] / scale`` (scale 1 copies exactly)."""
+    for i in range(side):
+        for j in range(side):
+            block[i, j] = plane[r0 + i, c0 + j] / scale
+
+
+@numba.njit(nogil=True, inline="always")
+def _copy_window(plane, r0, c0, side, scale, block) -> None:
+    """:func:`_copy_block`, unrolled for the released 7x7 window.
+
+    With a run-time ``side`` the 7-float rows run through the vector loop's scalar tail; a constant
+    side lets the compiler unroll and vectorise them, which halves the time of a Sub-DSI gather.
+    """
+    if side == RELEASED_SIDE:
+        _copy_block(plane, r0, c0, RELEASED_SIDE, scale, block)
+    else:
+        _copy_block(plane, r0, c0, side, scale, block)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -82,14 +104,16 @@ def _gather_one(
 ) -> None:
     num_planes = votes.shape[0]
     side = 2 * radius + 1
+    r0, c0 = row - radius, col - radius
+    one = np.float32(1.0)
     peak = np.float32(0.0)
     for d in range(num_planes):
         k = num_planes - 1 - d if flip else d
+        block = out[d]
+        _copy_window(votes[k], r0, c0, side, one, block)
         for i in range(side):
             for j in range(side):
-                v = votes[k, row - radius + i, col - radius + j]
-                out[d, i, j] = v
-                peak = max(peak, v)
+                peak = max(peak, block[i, j])
     if normalise and peak > 0:
         out /= peak  # the block is still in cache
 
@@ -153,10 +177,7 @@ def _stream_band(votes, rows, cols, radius, y0, y1, first, stop, conf, out) -> N
                     conf[y, x] = v if v > c else c
         d = num_planes - 1 - k  # near -> far
         for n in range(first, stop):
-            r0, c0 = rows[n] - radius, cols[n] - radius
-            for i in range(side):
-                for j in range(side):
-                    out[d, n, i, j] = votes[k, r0 + i, c0 + j]
+            _copy_window(votes[k], rows[n] - radius, cols[n] - radius, side, np.float32(1.0), out[d, n])
 
 
 @numba.njit(nogil=True, cache=True)
@@ -164,11 +185,11 @@ def _divide_planes(out, peaks, d0, d1) -> None:
     """``out[d, n] /= peaks[n]`` for planes d0..d1-1 of plane-major Sub-DSIs (read in memory order)."""
     _, count, side, _ = out.shape
     for d in range(d0, d1):
+        blocks = out[d].reshape(count, side * side)  # one loop over a block's S^2 values vectorises
         for n in range(count):
             peak = peaks[n]
-            for i in range(side):
-                for j in range(side):
-                    out[d, n, i, j] /= peak
+            for m in range(side * side):
+                blocks[n, m] /= peak
 
 
 @numba.njit(nogil=True, cache=True)
@@ -197,11 +218,7 @@ def _gather_planes(votes, rows, cols, radius, peaks, first, stop, out) -> None:
     for k in range(num_planes):
         d = num_planes - 1 - k  # near -> far
         for n in range(first, stop):
-            r0, c0 = rows[n] - radius, cols[n] - radius
-            peak = peaks[n]
-            for i in range(side):
-                for j in range(side):
-                    out[d, n, i, j] = votes[k, r0 + i, c0 + j] / peak
+            _copy_window(votes[k], rows[n] - radius, cols[n] - radius, side, peaks[n], out[d, n])
 
 
 def _bands(length: int, workers: int) -> list[int]:

@@ -171,8 +171,11 @@ def test_packing_follows_weight_updates_and_ignores_dropout():
     before = run(FastDerdNet(net), x)
     net.train()  # dropout active in the module; the fast path has eval semantics
     np.testing.assert_array_equal(run(FastDerdNet(net), x), before)
+    compiled_weights = FastDerdNet(net)._cpu_weights
+    assert FastDerdNet(net)._cpu_weights is compiled_weights  # unchanged weights: stacked once
     with torch.no_grad():
         net.dense_output[3].bias.add_(1.0)  # in place: the cached pack must be renewed
+    assert FastDerdNet(net)._cpu_weights is not compiled_weights
     after = run(FastDerdNet(net), x)
     np.testing.assert_allclose(after, before + 1.0, atol=1e-5)
     assert np.max(np.abs(after - numpy_forward(as_numpy(net), x))) <= 1e-5
