@@ -49,7 +49,7 @@ from geometry.camera import PinholeCamera
 from mapping import ArgmaxDepthConfig, DepthPlanes, Dsi, argmax_depth, morphological_filter, pixel_filter
 from mapping.derdnet import (
     DerdNetCheckpoint,
-    extract_sub_dsis,
+    confidence_and_sub_dsis,
     load_checkpoint,
     merge_neighbourhoods,
     normalised_to_depth,
@@ -428,12 +428,15 @@ def _raw_outputs(
     outs = [np.empty((rows.size, net.outputs), np.float32) for net in nets]
     # float32: same outputs as net(x) to 1e-5, faster
     fast = [FastDerdNet(net, device=device, precision=precision) for net in nets]
+    confidence = None  # the first chunk's pass over the DSI computes it; later chunks read only their blocks
     with torch.inference_mode():
         for start in range(0, rows.size, batch_size):
             stop = start + batch_size
-            x = torch.from_numpy(extract_sub_dsis(votes, rows[start:stop], cols[start:stop], radius)).to(
-                device
+            # plane by plane: 2x a gather of one Sub-DSI at a time for 2048 Sub-DSIs of a 640x480 DSI
+            confidence, sub = confidence_and_sub_dsis(
+                votes, rows[start:stop], cols[start:stop], radius, confidence=confidence
             )
+            x = torch.from_numpy(sub).to(device)
             for net, out in zip(fast, outs, strict=True):
                 out[start:stop] = net(x).cpu().numpy()
     return outs
