@@ -103,10 +103,30 @@ def mcemvs_border_mask(shape_hw: tuple[int, int], margin: int) -> np.ndarray:
     return keep
 
 
-def argmax_depth(dsi: Dsi, config: ArgmaxDepthConfig | None = None) -> SemiDenseDepth:
-    """The MC-EMVS argmax depth map of a DSI."""
+def argmax_depth(
+    dsi: Dsi,
+    config: ArgmaxDepthConfig | None = None,
+    *,
+    confidence_and_index: tuple[np.ndarray, np.ndarray] | None = None,
+) -> SemiDenseDepth:
+    """The MC-EMVS argmax depth map of a DSI.
+
+    Args:
+        dsi: the DSI.
+        config: pixel filter, 8-bit scale pin, median filter size, border.
+        confidence_and_index: ``confidence_and_argmax(dsi.votes)`` when the caller has it (both
+            (H, W)); None computes it (a pass over the whole DSI).
+    """
     config = config or ArgmaxDepthConfig()
-    confidence, index = confidence_and_argmax(dsi.votes)
+    if confidence_and_index is None:
+        confidence, index = confidence_and_argmax(dsi.votes)
+    else:
+        confidence, index = confidence_and_index
+        if confidence.shape != dsi.votes.shape[1:] or index.shape != dsi.votes.shape[1:]:
+            raise InputError(
+                f"confidence_and_index have shapes {confidence.shape} and {index.shape}, the DSI's "
+                f"images are {dsi.votes.shape[1:]}"
+            )
     mask = adaptive_threshold_mask(confidence_to_u8(confidence, config.max_confidence), config.pixel_filter)
     if config.median_size > 1:
         index = masked_lower_median(index, mask, config.median_size)

@@ -46,7 +46,15 @@ from evaluation import DSEC_BAD_PIX, MVSEC_BAD_PIX, DepthMetrics, StereoConstant
 from evaluation.depth_metrics import metric_cells
 from evaluation.gt_classes import NO_GT, class_errors, class_table, gt_pixel_classes
 from geometry.camera import PinholeCamera
-from mapping import ArgmaxDepthConfig, DepthPlanes, Dsi, argmax_depth, morphological_filter, pixel_filter
+from mapping import (
+    ArgmaxDepthConfig,
+    DepthPlanes,
+    Dsi,
+    argmax_depth,
+    confidence_and_argmax,
+    morphological_filter,
+    pixel_filter,
+)
 from mapping.derdnet import (
     DerdNetCheckpoint,
     confidence_and_sub_dsis,
@@ -412,6 +420,7 @@ def _net_on(net: torch.nn.Module, device: torch.device) -> torch.nn.Module:
 
 def _raw_outputs(
     votes: np.ndarray,
+    confidence: np.ndarray,
     rows: np.ndarray,
     cols: np.ndarray,
     radius: int,
@@ -428,12 +437,11 @@ def _raw_outputs(
     outs = [np.empty((rows.size, net.outputs), np.float32) for net in nets]
     # float32: same outputs as net(x) to 1e-5, faster
     fast = [FastDerdNet(net, device=device, precision=precision) for net in nets]
-    confidence = None  # the first chunk's pass over the DSI computes it; later chunks read only their blocks
     with torch.inference_mode():
         for start in range(0, rows.size, batch_size):
             stop = start + batch_size
             # plane by plane: 2x a gather of one Sub-DSI at a time for 2048 Sub-DSIs of a 640x480 DSI
-            confidence, sub = confidence_and_sub_dsis(
+            _, sub = confidence_and_sub_dsis(
                 votes, rows[start:stop], cols[start:stop], radius, confidence=confidence
             )
             x = torch.from_numpy(sub).to(device)
@@ -452,6 +460,7 @@ def _ensemble_mean(raw: SequenceOf[np.ndarray]) -> np.ndarray:
 
 def _derdnet_maps(
     dsi: Dsi,
+    confidence: np.ndarray,
     masks: dict[str, np.ndarray],
     groups: dict[str, tuple[DerdNetCheckpoint, ...]],
     config: ComparisonConfig,
@@ -461,7 +470,8 @@ def _derdnet_maps(
 
     The networks run once on the union of the selections (a pixel's output depends on its Sub-DSI
     only; F_orig is mostly inside F_denser), and each selection takes its own pixels from there.
-    ``device_nets`` caches each network on the device (by ``id`` of the checkpoint's net) across calls.
+    ``confidence`` is the DSI's (H, W) maximum over depth, which scales the Sub-DSIs. ``device_nets``
+    caches each network on the device (by ``id`` of the checkpoint's net) across calls.
     """
     device = resolve_device(config.device)
     union = np.logical_or.reduce(list(masks.values()))
@@ -480,7 +490,9 @@ def _derdnet_maps(
             if id(ckpt.net) not in device_nets:
                 device_nets[id(ckpt.net)] = _net_on(ckpt.net, device)
         nets = [device_nets[id(ckpt.net)] for _, _, ckpt in items]
-        outs = _raw_outputs(dsi.votes, rows, cols, radius, nets, config.batch_size, device, config.precision)
+        outs = _raw_outputs(
+            dsi.votes, confidence, rows, cols, radius, nets, config.batch_size, device, config.precision
+        )
         for (kind, i, _), out in zip(items, outs, strict=True):
             raw[kind][i] = out
             centres[kind] = (rows, cols)
@@ -617,16 +629,21 @@ class WindowEvaluator:
             groups = {k: self.weights.members(cameras, k) for k in ("single", "multi")}
             t0 = time.perf_counter()
             by_filter, masks = {}, {}
+            confidence, index = confidence_and_argmax(dsi.votes)  # the one pass over the DSI's planes
+            maps.confidence[cameras] = confidence
             for f in FILTERS:
-                argmax = argmax_depth(dsi, self._argmax_configs[f])
+                argmax = argmax_depth(dsi, self._argmax_configs[f], confidence_and_index=(confidence, index))
                 by_filter[f] = {"argmax": argmax.depth_m, "argmax_mf": morphological_filter(argmax).depth_m}
                 masks[f] = selection_mask(
-                    dsi.votes, self._argmax_configs[f].pixel_filter, max_confidence=config.max_confidence
+                    dsi.votes,
+                    self._argmax_configs[f].pixel_filter,
+                    max_confidence=config.max_confidence,
+                    confidence=confidence,
                 )
-                maps.confidence[cameras] = argmax.confidence
                 maps.selection[(cameras, f)] = masks[f]
             t1 = time.perf_counter()
-            for f, derd in _derdnet_maps(dsi, masks, groups, config, self._device_nets).items():
+            derdnet = _derdnet_maps(dsi, confidence, masks, groups, config, self._device_nets)
+            for f, derd in derdnet.items():
                 by_filter[f].update(derd)
             self.timings_s["argmax"] += t1 - t0
             self.timings_s["derdnet"] += time.perf_counter() - t1

@@ -69,8 +69,12 @@ def selected_pixels(mask: np.ndarray, radius: int = DEFAULT_RADIUS) -> tuple[np.
     """
     if mask.ndim != 2:
         raise InputError(f"a pixel mask is (H, W), got shape {mask.shape}")
-    rows, cols = np.nonzero(np.asarray(mask, bool) & border_mask(mask.shape, radius))
-    return rows.astype(np.int64), cols.astype(np.int64)
+    h, w = mask.shape
+    if 2 * radius >= min(h, w):
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    inner = np.asarray(mask[radius : h - radius, radius : w - radius], bool)  # border_mask(shape, radius)
+    rows, cols = np.nonzero(inner)
+    return rows.astype(np.int64) + radius, cols.astype(np.int64) + radius
 
 
 PARALLEL_MIN = 256  # fewer Sub-DSIs are gathered on one thread: a parallel launch costs more than it saves

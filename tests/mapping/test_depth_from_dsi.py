@@ -15,7 +15,7 @@ from mapping.depth_from_dsi import (
 from mapping.depth_map import SemiDenseDepth, radius_outlier_mask
 from mapping.depth_planes import DepthPlanes
 from mapping.dsi import Dsi, DsiGrid
-from mapping.pixel_selection import PixelFilter
+from mapping.pixel_selection import PixelFilter, confidence_and_argmax
 
 
 def naive_masked_lower_median(index, mask, size):
@@ -150,6 +150,23 @@ def test_argmax_depth_returns_the_peak_planes():
     np.testing.assert_array_equal(depth.confidence, dsi.votes.max(axis=0))
     assert depth.camera == dsi.grid.camera
     np.testing.assert_array_equal(depth.T_world_rv, dsi.grid.T_world_rv)
+
+
+def test_argmax_depth_given_the_confidence_and_index_is_the_same_map_and_leaves_them_alone():
+    dsi, _ = synthetic_dsi()
+    confidence, index = confidence_and_argmax(dsi.votes)
+    kept = confidence.copy(), index.copy()
+    given = argmax_depth(dsi, confidence_and_index=(confidence, index))
+    np.testing.assert_array_equal(given.depth_m, argmax_depth(dsi).depth_m)
+    assert given.num_points == 5
+    np.testing.assert_array_equal(confidence, kept[0])  # shared by both filters: the median
+    np.testing.assert_array_equal(index, kept[1])  # filter must not write into the caller's index
+    shifted = np.roll(index, 1, axis=1)  # another DSI's argmax gives another map
+    assert not np.array_equal(
+        argmax_depth(dsi, confidence_and_index=(confidence, shifted)).depth_m, given.depth_m, equal_nan=True
+    )
+    with pytest.raises(InputError, match="confidence_and_index have shapes"):
+        argmax_depth(dsi, confidence_and_index=(confidence[1:], index[1:]))
 
 
 def test_argmax_depth_without_median_keeps_each_pixels_own_plane():

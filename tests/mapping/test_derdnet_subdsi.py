@@ -14,7 +14,7 @@ from mapping.derdnet import (
     selected_pixels,
     selection_mask,
 )
-from mapping.pixel_selection import PixelFilter, confidence_and_argmax
+from mapping.pixel_selection import PixelFilter, border_mask, confidence_and_argmax
 
 torch.set_num_threads(1)
 
@@ -85,6 +85,13 @@ def test_selected_pixels_drop_the_border_in_row_major_order():
     np.testing.assert_array_equal(rows, np.repeat([3, 4, 5], 4))
     np.testing.assert_array_equal(cols, np.tile([3, 4, 5, 6], 3))
     assert selected_pixels(np.zeros((9, 10), bool), 3)[0].size == 0
+    assert selected_pixels(mask, 5)[0].size == 0  # no interior left
+    random_mask = np.random.default_rng(3).random((30, 41)) < 0.3
+    for radius in (0, 1, 4):
+        expected = np.nonzero(random_mask & border_mask(random_mask.shape, radius))
+        got = selected_pixels(random_mask.astype(np.uint8), radius)
+        np.testing.assert_array_equal(got[0], expected[0])
+        np.testing.assert_array_equal(got[1], expected[1])
 
 
 def test_selection_mask_keeps_a_bright_interior_pixel_and_drops_border_ones():
