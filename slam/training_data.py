@@ -257,7 +257,8 @@ def sequence_samples(
     bar.close()
     if not parts:
         raise InputError(f"{seq.name}: none of the DSIs {start}..{stop - 1} has a ground-truth depth map")
-    samples = TrainingSamples.concatenate(parts)
+    del part  # the list alone holds the parts, so concatenating frees each one once copied
+    samples = TrainingSamples.concatenate(parts, release=True)
     # concatenate lists the name once per part: one sequence, one index
     samples = TrainingSamples(
         samples.sub_dsis,
@@ -388,4 +389,5 @@ def build_training_samples(
                 report = {**report, "cache": str(path)}
         parts.append(samples)
         reports[seq.name] = report
-    return TrainingSamples.concatenate(parts), reports
+    del samples  # the list alone holds the parts, so concatenating frees each one once copied
+    return TrainingSamples.concatenate(parts, release=True), reports

@@ -131,26 +131,23 @@ class TrainingSamples:
         return [(self.sequences[s], int(d)) for s, d in pairs]
 
     @classmethod
-    def concatenate(cls, parts: list[TrainingSamples]) -> TrainingSamples:
+    def concatenate(cls, parts: list[TrainingSamples], *, release: bool = False) -> TrainingSamples:
         """All samples of ``parts`` (each part keeps its own sequences); they must share D, S, outputs,
-        depth range and spacing."""
+        depth range and spacing.
+
+        With ``release`` the list gives up each part (its entry becomes None) once its Sub-DSIs are
+        copied, so parts that nothing else holds are freed on the way: the peak stays near the total
+        plus one part instead of twice the total (gigabytes for a few sequences).
+        """
         if not parts:
             raise InputError("no training samples to concatenate")
         first = parts[0]
-        for p in parts[1:]:
-            if p.sub_dsis.shape[1:] != first.sub_dsis.shape[1:] or p.outputs != first.outputs:
-                raise InputError(
-                    f"samples disagree: Sub-DSIs {p.sub_dsis.shape[1:]} with {p.outputs} outputs vs "
-                    f"{first.sub_dsis.shape[1:]} with {first.outputs} outputs"
-                )
-            if (p.zmin_m, p.zmax_m, p.spacing) != (first.zmin_m, first.zmax_m, first.spacing):
-                raise InputError(
-                    f"samples come from DSIs over {p.zmin_m:g}-{p.zmax_m:g} m ({p.spacing}) and "
-                    f"{first.zmin_m:g}-{first.zmax_m:g} m ({first.spacing}); one network needs one range"
-                )
+        for i in range(1, len(parts)):
+            _check_compatible(parts[i], first)
         offsets = np.cumsum([0] + [len(p.sequences) for p in parts[:-1]])
-        return cls(
-            np.concatenate([p.sub_dsis for p in parts]),
+        sub_dsis = np.empty((sum(len(p) for p in parts), *first.sub_dsis.shape[1:]), np.float32)
+        joined = cls(
+            sub_dsis,  # filled below: np.empty's pages are committed as each part is copied in
             np.concatenate([p.targets_m for p in parts]),
             np.concatenate([p.dsi_index for p in parts]),
             np.concatenate([p.sequence_index + o for p, o in zip(parts, offsets, strict=True)]),
@@ -160,6 +157,28 @@ class TrainingSamples:
             first.zmin_m,
             first.zmax_m,
             first.spacing,
+        )
+        del first  # with release, the last reference to the first part is the list's
+        start = 0
+        for i in range(len(parts)):
+            n = len(parts[i])
+            joined.sub_dsis[start : start + n] = parts[i].sub_dsis
+            start += n
+            if release:
+                parts[i] = None  # type: ignore[call-overload]
+        return joined
+
+
+def _check_compatible(part: TrainingSamples, first: TrainingSamples) -> None:
+    if part.sub_dsis.shape[1:] != first.sub_dsis.shape[1:] or part.outputs != first.outputs:
+        raise InputError(
+            f"samples disagree: Sub-DSIs {part.sub_dsis.shape[1:]} with {part.outputs} outputs vs "
+            f"{first.sub_dsis.shape[1:]} with {first.outputs} outputs"
+        )
+    if (part.zmin_m, part.zmax_m, part.spacing) != (first.zmin_m, first.zmax_m, first.spacing):
+        raise InputError(
+            f"samples come from DSIs over {part.zmin_m:g}-{part.zmax_m:g} m ({part.spacing}) and "
+            f"{first.zmin_m:g}-{first.zmax_m:g} m ({first.spacing}); one network needs one range"
         )
 
 
@@ -384,10 +403,10 @@ def evaluate(
     return abs_raw / count, abs_clip / count * (samples.zmax_m - samples.zmin_m)
 
 
-def _check_trainable(samples: TrainingSamples, what: str) -> None:
-    if len(samples) == 0:
+def _check_trainable(targets_m: np.ndarray, what: str) -> None:
+    if len(targets_m) == 0:
         raise InputError(f"no {what} samples: the selected DSIs have no selected pixels with ground truth")
-    if not np.isfinite(samples.targets_m).any():
+    if not np.isfinite(targets_m).any():
         raise InputError(f"the {what} samples have no ground-truth depth at all")
 
 
@@ -396,6 +415,7 @@ def train_network(
     val: TrainingSamples | None = None,
     config: TrainConfig | None = None,
     *,
+    index: np.ndarray | None = None,
     progress: bool = True,
     desc: str = "train",
 ) -> TrainResult:
@@ -405,6 +425,8 @@ def train_network(
         train: training samples (their D, radius and outputs set the network's).
         val: validation samples (None or empty: the last epoch is kept).
         config: optimisation settings.
+        index: (M,) int positions in ``train`` to learn from, as ``train.subset(index)`` would (the
+            same network bit for bit) without copying their Sub-DSIs; None: all samples.
         progress: show a tqdm bar per epoch with the running loss.
         desc: label of the bar.
 
@@ -415,7 +437,12 @@ def train_network(
         InputError: no samples or no ground truth; val samples shaped unlike the training ones.
     """
     config = config or TrainConfig()
-    _check_trainable(train, "training")
+    rows = np.arange(len(train)) if index is None else np.asarray(index, np.int64).reshape(-1)
+    if rows.size and not (0 <= rows.min() and rows.max() < len(train)):
+        raise InputError(
+            f"index must lie in [0, {len(train)}), the training samples; got {rows.min()}..{rows.max()}"
+        )
+    _check_trainable(train.targets_m[rows], "training")
     if val is not None and len(val) == 0:
         val = None
     if val is not None and (val.sub_dsis.shape[1:], val.outputs) != (train.sub_dsis.shape[1:], train.outputs):
@@ -424,10 +451,10 @@ def train_network(
     seed_everything(config.seed)
     net = DerdNet(train.radius, train.outputs).to(dev)
     optimizer = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    targets = normalise_targets(train.targets_m, train.zmin_m, train.zmax_m)
+    targets = normalise_targets(train.targets_m[rows], train.zmin_m, train.zmax_m)
     order_rng = torch.Generator().manual_seed(config.seed)  # the data order depends on the seed only
     scale_m = train.zmax_m - train.zmin_m
-    n = len(train)
+    n = len(rows)
     steps_per_epoch = math.ceil(n / config.batch_size)
     if config.max_batches_per_epoch is not None:
         steps_per_epoch = min(steps_per_epoch, config.max_batches_per_epoch)
@@ -453,9 +480,9 @@ def train_network(
             leave=False,
         )
         for step in bar:
-            index = np.sort(order[step * config.batch_size : (step + 1) * config.batch_size])
-            x = torch.from_numpy(train.sub_dsis[index]).to(dev)
-            t = torch.from_numpy(targets[index]).to(dev)
+            batch = np.sort(order[step * config.batch_size : (step + 1) * config.batch_size])
+            x = torch.from_numpy(train.sub_dsis[rows[batch]]).to(dev)
+            t = torch.from_numpy(targets[batch]).to(dev)
             y = net(x)
             loss = masked_l1_loss(y, t)
             loss.backward()
@@ -549,7 +576,9 @@ def train_member(
             "use more DSIs or a larger val_every"
         )
     val = samples.subset(split.val) if split.val.any() else None
-    result = train_network(samples.subset(split.train), val, config, progress=progress, desc=member)
+    # the member's half of the samples is not copied: gigabytes for a few sequences
+    train_rows = np.flatnonzero(split.train)
+    result = train_network(samples, val, config, index=train_rows, progress=progress, desc=member)
     result.extra.update(
         member=member,
         train_samples=int(split.train.sum()),

@@ -2,6 +2,10 @@
 and the checkpoints it writes."""
 
 import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -63,6 +67,68 @@ def peak_samples(n, num_planes=16, radius=2, seed=0, distractors=False, dsi_of=N
         ZMIN,
         ZMAX,
     )
+
+
+def test_concatenate_keeps_every_sample_and_offsets_the_sequence_index():
+    parts = [peak_samples(n, seed=n) for n in (30, 20, 10)]
+    joined = TrainingSamples.concatenate(parts)
+    np.testing.assert_array_equal(joined.sub_dsis, np.concatenate([p.sub_dsis for p in parts]))
+    np.testing.assert_array_equal(joined.targets_m, np.concatenate([p.targets_m for p in parts]))
+    np.testing.assert_array_equal(joined.dsi_index, np.concatenate([p.dsi_index for p in parts]))
+    np.testing.assert_array_equal(joined.sequence_index, np.repeat([0, 1, 2], [30, 20, 10]))
+    assert joined.sequences == ("peaks",) * 3
+    assert all(p is not None for p in parts)  # without release the caller's list is left alone
+    released = TrainingSamples.concatenate(parts, release=True)
+    assert parts == [None, None, None]
+    np.testing.assert_array_equal(released.sub_dsis, joined.sub_dsis)
+    with pytest.raises(InputError, match="disagree"):
+        TrainingSamples.concatenate([peak_samples(5), peak_samples(5, num_planes=8)])
+
+
+# the peak resident memory of concatenating 8 parts of 39 MB that only the list holds, in a fresh
+# interpreter; the kernel's high-water mark is reset just before, so that a larger transient peak
+# earlier in the process (imports, JIT compilation) cannot hide the copy
+PEAK_RSS_OF_CONCATENATE = textwrap.dedent(
+    """
+    import re, sys
+    from pathlib import Path
+    import numpy as np
+    from mapping.derdnet.training import TrainingSamples
+
+    def status_kib(field):
+        return int(re.search(field + r":\\s+(\\d+) kB", Path("/proc/self/status").read_text()).group(1))
+
+    def part(n):
+        zeros = np.zeros(n, np.int64)
+        return TrainingSamples(np.ones((n, 100, 7, 7), np.float32), np.full((n, 1), 10.0, np.float32),
+                               zeros, zeros, zeros, zeros, ("s",), 4.0, 50.0)
+
+    parts = [part(2000) for _ in range(8)]
+    Path("/proc/self/clear_refs").write_text("5")  # VmHWM := VmRSS
+    before = status_kib("VmRSS")
+    joined = TrainingSamples.concatenate(parts, release=sys.argv[1] == "release")
+    peak = status_kib("VmHWM")
+    assert float(joined.sub_dsis.sum()) == 8 * 2000 * 4900
+    print((peak - before) / 1024, 8 * 2000 * 4900 * 4 / 2**20)
+    """
+)
+
+
+@pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux's /proc/self/clear_refs")
+@pytest.mark.parametrize("mode", ["release", "keep"])
+def test_concatenate_with_release_frees_each_part_once_copied(mode):
+    result = subprocess.run(
+        [sys.executable, "-c", PEAK_RSS_OF_CONCATENATE, mode],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    )
+    growth_mib, total_mib = map(float, result.stdout.split())
+    if mode == "release":
+        assert growth_mib < 0.3 * total_mib  # one part (1/8) above the parts already resident
+    else:
+        assert growth_mib > 0.9 * total_mib  # the copy on top of the parts: what release avoids
 
 
 # ---------------------------------------------------------------- loss and targets
@@ -149,6 +215,23 @@ def test_seeded_runs_give_identical_weights_and_other_seeds_do_not():
         samples, None, TrainConfig(epochs=2, batch_size=16, seed=4, val_every=0), progress=False
     )
     assert not torch.equal(c.net.state_dict()["gru.weight_hh_l0"], sa["gru.weight_hh_l0"])
+
+
+def test_training_on_an_index_equals_training_on_the_copied_subset():
+    samples = peak_samples(160, num_planes=8, radius=1, seed=5)
+    index = np.flatnonzero(np.arange(160) % 3 != 1)  # 107 of the samples, as a member's split takes them
+    config = TrainConfig(epochs=2, batch_size=16, seed=2, val_every=0)
+    copied = train_network(samples.subset(index), None, config, progress=False)
+    in_place = train_network(samples, None, config, index=index, progress=False)
+    for key, value in copied.net.state_dict().items():
+        assert torch.equal(in_place.net.state_dict()[key], value), key
+    assert [h.train_loss for h in in_place.history] == [h.train_loss for h in copied.history]
+    everything = train_network(samples, None, config, progress=False)
+    assert not torch.equal(
+        everything.net.state_dict()["gru.weight_hh_l0"], copied.net.state_dict()["gru.weight_hh_l0"]
+    )
+    with pytest.raises(InputError, match=r"index must lie in \[0, 160\)"):
+        train_network(samples, None, config, index=np.array([0, 160]), progress=False)
 
 
 def test_training_learns_depth_from_the_peak_plane():
