@@ -3,20 +3,23 @@
 They were trained on the toolkit's synthetic training drives (``synthetic_street_train1..6``: DSEC-like
 streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 m) with::
 
-    slam-train --config configs/training/synthetic_street.yaml --epochs 20 --lr-schedule cosine \
+    slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
         --sequences synthetic_street_train1 synthetic_street_train2 synthetic_street_train3 \
-        synthetic_street_train4 synthetic_street_train5 synthetic_street_train6 --out runs/derdnet/stereo
+        synthetic_street_train4 synthetic_street_train5 synthetic_street_train6 \
+        --max-samples-per-dsi 2000 --out runs/derdnet/stereo
     slam-train --config configs/training/synthetic_street.yaml --epochs 20 --lr-schedule cosine \
         --monocular --out runs/derdnet/monocular
     slam-train --config configs/training/synthetic_street.yaml --epochs 20 --lr-schedule cosine \
         --multipixel --out runs/derdnet/multipixel
 
-(20 epochs with a cosine learning rate instead of the paper's 3 constant ones, which leave the
-synthetic training set underfitted, and for the stereo weights six street layouts instead of the
-preset's three. On the held-out synthetic_street, in the default ``slam-run``, the stereo weights give
-an F_orig MAE of 2.69 m against MC-EMVS's 4.00 m; three layouts and 30 epochs had given 2.87 m against
-4.02 m. Over its 9 windows of 1.4-2.2 s (``slam-eval depth --time-range 1.2 2.3``): multi-pixel 3.42 m
-(3 epochs: 3.91 m), monocular 4.37 m against EMVS's 6.33 m (3 epochs: 4.59 m).)
+(Cosine learning rates over 12-20 epochs instead of the paper's 3 constant ones, which leave the
+synthetic training set underfitted; for the stereo weights six street layouts instead of the preset's
+three, and 2000 Sub-DSIs per DSI instead of 1000: 456k samples, 8.9 GB, which training holds once, in
+10.8 GB. Validation MAE of the members: 1.82 m (even) and 1.64 m (odd). On the held-out
+synthetic_street, in the default ``slam-run``, the stereo weights give an F_orig MAE of 2.63 m against
+MC-EMVS's 4.00 m; 1000 per DSI and 20 epochs had given 2.69 m, three layouts and 30 epochs 2.87 m
+against 4.02 m. Over its 9 windows of 1.4-2.2 s (``slam-eval depth --time-range 1.2 2.3``):
+multi-pixel 3.42 m (3 epochs: 3.91 m), monocular 4.37 m against EMVS's 6.33 m (3 epochs: 4.59 m).)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
