@@ -1,17 +1,24 @@
 """Where depth errors come from: ground-truth pixels split into classes that no method handles alike.
 
-Mean errors of semi-dense event depth are dominated by a few gross errors, and two kinds of pixels
-cause most of them (on the synthetic street, the quarter of the F_orig pixels in these two classes
+Mean errors of semi-dense event depth are dominated by a few gross errors, and a few kinds of pixels
+cause most of them (on the synthetic street, the quarter of the F_orig pixels outside ``smooth``
 carries three quarters of DERD-Net's mean error):
 
 * ``beyond_range``: GT outside the DSI's depth range [zmin, zmax]. Every estimate lies inside it, so
   each such pixel errs by at least its distance to the range (``floor_m``). The paper's protocol does
   not clip test GT; street GT reaches far beyond DSEC's 50 m far plane.
-* ``discontinuity``: GT inside the range but with a depth edge within the pixel's window (the
-  largest / smallest finite GT depth in a ``window_px`` square, by default the 7x7 of a Sub-DSI, at
-  least ``jump_ratio``). The rays of the nearer edge fill the DSI around it, so whether a pixel next
-  to an occluding contour sees the near or the far surface is ambiguous in the ray densities.
+* ``beside_occluder``: GT inside the range, on the far side of an occluding contour: a neighbour
+  (8-neighbourhood) is nearer by at least ``jump_ratio``. The contour's rays land on both pixels
+  beside it (the contour lies between pixel centres; bilinear votes split it), so the DSI shows
+  this pixel the nearer surface's peak, and both methods give it about the near depth: on the
+  street, 5 % of the F_orig points, a fifth of DERD-Net's mean error and a seventh of MC-EMVS's.
+* ``discontinuity``: any other in-range pixel with a depth edge within its window (the largest /
+  smallest finite GT depth in a ``window_px`` square, by default the 7x7 of a Sub-DSI, at least
+  ``jump_ratio``): the nearer surface's rays fill part of its Sub-DSI.
 * ``smooth``: the rest.
+
+Class codes are the indices into :data:`GT_CLASSES` (run folders store them). ``beside_occluder`` has
+the last code: window files of earlier versions hold its pixels as ``discontinuity``.
 
 :func:`class_errors` gives each class's share of the points, its mean error and its contribution
 to the overall mean error (the contributions add up to the MAE).
@@ -24,9 +31,10 @@ from scipy.ndimage import maximum_filter, minimum_filter
 
 from core.errors import ConfigError, InputError
 
-GT_CLASSES = ("smooth", "discontinuity", "beyond_range")
+GT_CLASSES = ("smooth", "discontinuity", "beyond_range", "beside_occluder")
 NO_GT = -1  # class code of pixels without ground truth
-SMOOTH, DISCONTINUITY, BEYOND_RANGE = range(3)
+SMOOTH, DISCONTINUITY, BEYOND_RANGE, BESIDE_OCCLUDER = range(4)
+TABLE_ORDER = ("smooth", "discontinuity", "beside_occluder", "beyond_range")  # report columns
 WINDOW_PX = 7
 JUMP_RATIO = 1.5
 
@@ -42,7 +50,8 @@ def gt_pixel_classes(
 
     Args:
         depth_range_m: (zmin, zmax) of the DSI [m].
-        window_px: odd side of the square in which a depth edge makes a ``discontinuity``.
+        window_px: odd side of the square in which a depth edge makes a ``discontinuity`` (a
+            ``beside_occluder`` pixel needs the edge within its 3x3 neighbourhood, whatever this is).
         jump_ratio: the largest / smallest GT depth in that square that counts as an edge (> 1).
     """
     gt = np.asarray(gt_m, np.float64)
@@ -55,11 +64,14 @@ def gt_pixel_classes(
         raise ConfigError(f"window_px must be odd and >= 1 and jump_ratio > 1, got {window_px}, {jump_ratio}")
     valid = np.isfinite(gt) & (gt > 0)
     # pixels without GT (and the outside of the image) take part in neither the minimum nor the maximum
-    near = minimum_filter(np.where(valid, gt, np.inf), size=window_px, mode="constant", cval=np.inf)
+    finite_or_inf = np.where(valid, gt, np.inf)
+    near = minimum_filter(finite_or_inf, size=window_px, mode="constant", cval=np.inf)
     far = maximum_filter(np.where(valid, gt, -np.inf), size=window_px, mode="constant", cval=-np.inf)
+    nearest_neighbour = minimum_filter(finite_or_inf, size=3, mode="constant", cval=np.inf)
     classes = np.full(gt.shape, NO_GT, np.int8)
     classes[valid] = SMOOTH
     classes[valid & (far >= jump_ratio * near)] = DISCONTINUITY
+    classes[valid & (gt >= jump_ratio * nearest_neighbour)] = BESIDE_OCCLUDER
     classes[valid & ((gt < zmin) | (gt > zmax))] = BEYOND_RANGE
     return classes
 
@@ -105,24 +117,31 @@ CLASS_COLUMNS = (
     "Smooth Err [{unit}]",
     "Edge [%]",
     "Edge Err [{unit}]",
+    "Beside occluder [%]",
+    "Beside occluder Err [{unit}]",
     "Beyond [%]",
     "Beyond Err [{unit}]",
     "Beyond floor [{unit}]",
 )
 CLASS_LEGEND = (
     "GT pixel classes (evaluation.gt_classes): Smooth; Edge = a depth edge (largest / smallest GT "
-    f"depth ≥ {JUMP_RATIO}) within the {WINDOW_PX}x{WINDOW_PX} window around the pixel; Beyond = GT "
-    "outside the DSI's depth range, where any estimate errs at least by the floor (the mean distance "
-    "of the GT to the range). [%]: share of the points with GT; Err: mean error of the class."
+    f"depth ≥ {JUMP_RATIO}) within the {WINDOW_PX}x{WINDOW_PX} window around the pixel; Beside occluder "
+    f"= a neighbouring pixel is nearer by {JUMP_RATIO}x or more, so the DSI shows this pixel that "
+    "contour's rays too (counted apart from Edge); Beyond = GT outside the DSI's depth range, where "
+    "any estimate errs at least by the floor (the mean distance of the GT to the range). [%]: share "
+    "of the points with GT; Err: mean error of the class."
 )
 
 
 def class_cells(split: dict[str, dict[str, float | int]], length_scale: float = 1.0) -> list[str]:
     """The :data:`CLASS_COLUMNS` cells of a :func:`class_errors` split (lengths times ``length_scale``,
-    "–" where a class has no point)."""
+    "–" where a class has no point or the split does not have it: reports written before the class)."""
     total = sum(int(c["n_points"]) for c in split.values())
     cells = []
-    for name in GT_CLASSES:
+    for name in TABLE_ORDER:
+        if name not in split:
+            cells += ["–", "–"]
+            continue
         n = int(split[name]["n_points"])
         cells.append(f"{100 * n / total:.1f}" if total else "–")
         cells.append(f"{length_scale * float(split[name]['mae_m']):.3f}" if n else "–")

@@ -18,7 +18,8 @@ ten metrics are computed once on the pool (:func:`evaluation.compute_depth_metri
 already clipped to the checkpoint's [zmin, zmax] by the network output mapping; GT is NOT clipped).
 ``n_points`` is the number of pixels that received a depth, with or without GT (the paper's #Points).
 Each pooled error is also split by the GT pixel's class (:mod:`evaluation.gt_classes`: smooth, at a
-depth discontinuity, beyond the DSI's depth range), which says where a method's mean error comes from.
+depth discontinuity, beside an occluder, beyond the DSI's depth range), which says where a method's
+mean error comes from.
 
 Deviation from the reference, on purpose: a multi-pixel depth map averages overlapping 3x3
 predictions and each pixel of the map is evaluated ONCE; the reference counts every one of the 9

@@ -4,7 +4,8 @@ One row per pose source (``gt``, then ``tracked``), at the window in the middle 
 the F_orig pixel selection, MC-EMVS argmax, DERD-Net and the ground truth at DERD-Net's pixels, all
 on one inverse-depth colour scale over the DSI range (near = red), black where there is no depth;
 then the GT class of DERD-Net's pixels (:mod:`evaluation.gt_classes`, the report's error split:
-grey smooth, orange at a depth edge, blue beyond the depth range), when the window files hold it.
+grey smooth, orange at a depth edge, red beside an occluder, blue beyond the depth range), when the
+window files hold it.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import cv2
 import numpy as np
 
 from core.errors import InputError
-from evaluation.gt_classes import BEYOND_RANGE, DISCONTINUITY, SMOOTH
+from evaluation.gt_classes import BESIDE_OCCLUDER, BEYOND_RANGE, DISCONTINUITY, SMOOTH
 from slam.cli.dsi import colorize_inverse_depth
 
 COLUMNS = (
@@ -23,9 +24,14 @@ COLUMNS = (
     "MC-EMVS",
     "DERD-Net",
     "GT at DERD-Net pixels",
-    "GT class: grey smooth, orange edge, blue beyond",
+    "GT class: grey smooth, orange edge, red occluder, blue beyond",
 )
-CLASS_BGR = {SMOOTH: (160, 160, 160), DISCONTINUITY: (0, 165, 255), BEYOND_RANGE: (255, 128, 0)}
+CLASS_BGR = {
+    SMOOTH: (160, 160, 160),
+    DISCONTINUITY: (0, 165, 255),
+    BESIDE_OCCLUDER: (40, 40, 230),
+    BEYOND_RANGE: (255, 128, 0),
+}
 
 
 def colorize_gt_classes(classes: np.ndarray, shown: np.ndarray) -> np.ndarray:

@@ -83,7 +83,7 @@ def test_json_has_every_combination(run_dir):
     # the GT-class split covers the same points: its contributions add up to the mean error
     for r in report["results"]:
         split = r["by_gt_class"]
-        assert set(split) == {"smooth", "discontinuity", "beyond_range"}
+        assert set(split) == {"smooth", "discontinuity", "beyond_range", "beside_occluder"}
         total = sum(c["contribution_m"] for c in split.values())
         assert total == pytest.approx(r["metrics"]["mae_m"], rel=1e-9), (r["method"], r["filter"])
         assert all(c["floor_m"] <= c["contribution_m"] + 1e-12 for c in split.values())
