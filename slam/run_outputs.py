@@ -11,8 +11,8 @@ Layout (times are µs on the sequence clock, depth in metres, NaN = no estimate)
         t_us, T_world_rv, K, size_wh, cameras, bad_pix_baseline_m, bad_pix_focal_px, bad_pix_name,
         selection_<filter>, depth_<method>_<filter> (methods mcemvs / derdnet as in report.json,
         filters orig / denser), depth_gt and gt_class (int8, evaluation.gt_classes: 0 smooth,
-        1 discontinuity, 2 beyond range, 3 beside an occluder, -1 none), both at the pixels that have an estimate, and
-        dsi_depth_range_m (zmin, zmax) of the DSI
+        1 discontinuity, 2 beyond range, 3 beside an occluder, -1 none), both at the pixels that
+        have an estimate, and dsi_depth_range_m (zmin, zmax) of the DSI
     windows/<pose source>/<t_us>.ply    DERD-Net's F_orig points in the world frame (field depth)
 
 Ground truth is kept only where some estimate exists: that is all the depth metrics read, and it

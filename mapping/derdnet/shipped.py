@@ -1,25 +1,27 @@
 """DERD-Net weights shipped inside the package (state dicts only, with their metadata sidecars).
 
-They were trained on the toolkit's synthetic training drives (``synthetic_street_train1..6``: DSEC-like
+They were trained on the toolkit's synthetic training drives (``synthetic_street_train1..12``: DSEC-like
 streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 m) with::
 
+    TWELVE=$(printf 'synthetic_street_train%d ' $(seq 1 12))
     slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
-        --sequences synthetic_street_train1 synthetic_street_train2 synthetic_street_train3 \
-        synthetic_street_train4 synthetic_street_train5 synthetic_street_train6 \
-        --max-samples-per-dsi 2000 --out runs/derdnet/stereo
+        --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo
+    slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
+        --multipixel --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/multipixel
     slam-train --config configs/training/synthetic_street.yaml --epochs 20 --lr-schedule cosine \
         --monocular --out runs/derdnet/monocular
-    slam-train --config configs/training/synthetic_street.yaml --epochs 20 --lr-schedule cosine \
-        --multipixel --out runs/derdnet/multipixel
 
 (Cosine learning rates over 12-20 epochs instead of the paper's 3 constant ones, which leave the
-synthetic training set underfitted; for the stereo weights six street layouts instead of the preset's
-three, and 2000 Sub-DSIs per DSI instead of 1000: 456k samples, 8.9 GB, which training holds once, in
-10.8 GB. Validation MAE of the members: 1.82 m (even) and 1.64 m (odd). On the held-out
-synthetic_street, in the default ``slam-run``, the stereo weights give an F_orig MAE of 2.63 m against
-MC-EMVS's 4.00 m; 1000 per DSI and 20 epochs had given 2.69 m, three layouts and 30 epochs 2.87 m
-against 4.02 m. Over its 9 windows of 1.4-2.2 s (``slam-eval depth --time-range 1.2 2.3``):
-multi-pixel 3.42 m (3 epochs: 3.91 m), monocular 4.37 m against EMVS's 6.33 m (3 epochs: 4.59 m).)
+synthetic training set underfitted; for the stereo and multi-pixel weights twelve street layouts
+instead of the preset's three: 456k samples, 8.9 GB, which training holds once. Each drive is
+simulated on first use (~2.5 min, then cached), each training takes ~30 min on 2 cores. Validation
+MAE of the members (every 10th DSI of the twelve layouts): stereo 1.66 m (even) and 1.57 m (odd),
+multi-pixel 1.66 / 1.62 m.
+On the held-out synthetic_street, in the default ``slam-run``, the stereo weights give an F_orig MAE
+of 2.57 m against MC-EMVS's 4.00 m (F_denser 3.01 m on 2.6x the points); six layouts gave 2.63 m (2000
+per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against 4.02 m. ``slam-eval depth`` over all
+98 windows: multi-pixel F_orig 2.82 m on 3.7x MC-EMVS's points (three layouts: 3.23 m), F_denser
+3.16 m; monocular (three layouts) 3.91 m against EMVS's 5.63 m.)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
