@@ -50,8 +50,8 @@ def gt_pixel_classes(
 
     Args:
         depth_range_m: (zmin, zmax) of the DSI [m].
-        window_px: odd side of the square in which a depth edge makes a ``discontinuity`` (a
-            ``beside_occluder`` pixel needs the edge within its 3x3 neighbourhood, whatever this is).
+        window_px: odd side of the square in which a depth edge makes a ``discontinuity``
+            (``beside_occluder`` always looks at the 3x3 neighbourhood).
         jump_ratio: the largest / smallest GT depth in that square that counts as an edge (> 1).
     """
     gt = np.asarray(gt_m, np.float64)

@@ -1,7 +1,7 @@
 # DERD-Net on the synthetic DSEC-like street (zurich_city_04 stereo calibration, 4-50 m, D = 100,
 # 0.2 s windows every 0.1 s): train on the three training drives, test on synthetic_street, which
-# training never reads. The shipped weights come from this preset with cosine learning rates (the stereo
-# and multi-pixel ones from twelve layouts; the exact commands are in mapping/derdnet/shipped.py).
+# training never reads. The shipped weights come from this preset with cosine learning rates and
+# twelve layouts (the exact commands are in mapping/derdnet/shipped.py).
 name: synthetic_street
 description: >-
   Train on synthetic_street_train1..3 (other seeds: other street layouts and drives), test on the
