@@ -442,7 +442,8 @@ def train_network(
         raise InputError(
             f"index must lie in [0, {len(train)}), the training samples; got {rows.min()}..{rows.max()}"
         )
-    _check_trainable(train.targets_m[rows], "training")
+    targets_m = train.targets_m[rows]  # small (N x outputs); the Sub-DSIs are read per batch
+    _check_trainable(targets_m, "training")
     if val is not None and len(val) == 0:
         val = None
     if val is not None and (val.sub_dsis.shape[1:], val.outputs) != (train.sub_dsis.shape[1:], train.outputs):
@@ -451,7 +452,7 @@ def train_network(
     seed_everything(config.seed)
     net = DerdNet(train.radius, train.outputs).to(dev)
     optimizer = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    targets = normalise_targets(train.targets_m[rows], train.zmin_m, train.zmax_m)
+    targets = normalise_targets(targets_m, train.zmin_m, train.zmax_m)
     order_rng = torch.Generator().manual_seed(config.seed)  # the data order depends on the seed only
     scale_m = train.zmax_m - train.zmin_m
     n = len(rows)
