@@ -21,7 +21,8 @@ F_orig MAE of 2.57 m against MC-EMVS's 4.00 m (F_denser 3.01 m on 2.6x the point
 2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against 4.02 m. ``slam-eval
 depth`` over all 98 windows: multi-pixel F_orig 2.82 m on 3.7x MC-EMVS's points (three layouts: 3.23
 m), F_denser 3.16 m; monocular F_orig 3.58 m against EMVS's 5.63 m (three layouts and 20 epochs: 3.91
-m).)
+m). Stereo weights trained on F_orig pixels instead of F_denser ones (``--filter orig``) gave 2.61 m
+on F_orig and 3.53 m on F_denser.)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
