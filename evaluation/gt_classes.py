@@ -35,6 +35,7 @@ GT_CLASSES = ("smooth", "discontinuity", "beyond_range", "beside_occluder")
 NO_GT = -1  # class code of pixels without ground truth
 SMOOTH, DISCONTINUITY, BEYOND_RANGE, BESIDE_OCCLUDER = range(4)
 TABLE_ORDER = ("smooth", "discontinuity", "beside_occluder", "beyond_range")  # report columns
+OBSERVABLE = ("smooth", "discontinuity")  # in range and not beside an occluder: the DSI holds their depth
 WINDOW_PX = 7
 JUMP_RATIO = 1.5
 
@@ -122,6 +123,7 @@ CLASS_COLUMNS = (
     "Beyond [%]",
     "Beyond Err [{unit}]",
     "Beyond floor [{unit}]",
+    "Observable Err [{unit}]",
 )
 CLASS_LEGEND = (
     "GT pixel classes (evaluation.gt_classes): Smooth; Edge = a depth edge (largest / smallest GT "
@@ -129,13 +131,15 @@ CLASS_LEGEND = (
     f"= a neighbouring pixel is nearer by {JUMP_RATIO}x or more, so the DSI shows this pixel that "
     "contour's rays too (counted apart from Edge); Beyond = GT outside the DSI's depth range, where "
     "any estimate errs at least by the floor (the mean distance of the GT to the range). [%]: share "
-    "of the points with GT; Err: mean error of the class."
+    "of the points with GT; Err: mean error of the class; Observable Err: mean error of Smooth and Edge "
+    "together, the pixels in range and not beside an occluder, whose depth the DSI can show."
 )
 
 
 def class_cells(split: dict[str, dict[str, float | int]], length_scale: float = 1.0) -> list[str]:
     """The :data:`CLASS_COLUMNS` cells of a :func:`class_errors` split (lengths times ``length_scale``,
-    "–" where a class has no point or the split does not have it: reports written before the class)."""
+    "–" where a class has no point or the split does not have it: reports written before the class,
+    whose Edge pixels include those beside an occluder, so that they have no Observable Err either)."""
     total = sum(int(c["n_points"]) for c in split.values())
     cells = []
     for name in TABLE_ORDER:
@@ -148,7 +152,12 @@ def class_cells(split: dict[str, dict[str, float | int]], length_scale: float = 
     beyond = split["beyond_range"]
     n = int(beyond["n_points"])
     cells.append(f"{length_scale * float(beyond['floor_m']) * total / n:.3f}" if n else "–")
-    return cells
+    observed = [split[name] for name in OBSERVABLE if int(split[name]["n_points"])]
+    n_observed = sum(int(c["n_points"]) for c in observed)
+    if "beside_occluder" not in split or not n_observed:
+        return [*cells, "–"]
+    error_sum = sum(float(c["mae_m"]) * int(c["n_points"]) for c in observed)
+    return [*cells, f"{length_scale * error_sum / n_observed:.3f}"]
 
 
 def class_table(

@@ -81,15 +81,19 @@ def test_class_errors_split_the_mean_error_with_floors():
     assert beyond["contribution_m"] == pytest.approx(35 / 6) and beyond["floor_m"] == pytest.approx(5.0)
     assert sum(c["contribution_m"] for c in split.values()) == pytest.approx(np.abs(est - gt).mean())
     # table cells in report order (smooth, edge, beside occluder, beyond): shares of the points,
-    # class means, then the beyond class's mean floor ((20 + 10) / 2 m)
+    # class means, the beyond class's mean floor ((20 + 10) / 2 m), then the mean error of smooth and
+    # edge together ((0.5 + 1 + 10) / 3 m)
     assert class_cells(split) == [
-        "33.3", "0.750", "16.7", "10.000", "16.7", "20.000", "33.3", "17.500", "15.000"
+        "33.3", "0.750", "16.7", "10.000", "16.7", "20.000", "33.3", "17.500", "15.000", "3.833"
     ]  # fmt: skip
     empty = class_errors(est[:2], gt[:2], classes[:2], (4.0, 50.0))
-    assert np.isnan(empty["beyond_range"]["mae_m"]) and class_cells(empty)[-3:] == ["0.0", "–", "–"]
-    # a split from a report written before the beside-occluder class: its cells are blank
+    assert np.isnan(empty["beyond_range"]["mae_m"])
+    assert class_cells(empty)[-4:] == ["0.0", "–", "–", "0.750"]
+    # a split from a report written before the beside-occluder class: its cells are blank, and so is
+    # the observable error, since its edge pixels still hold those beside an occluder
     old = {name: fields for name, fields in split.items() if name != "beside_occluder"}
     assert class_cells(old)[4:6] == ["–", "–"] and class_cells(old)[:2] == ["40.0", "0.750"]
+    assert class_cells(old)[-1] == "–"
 
 
 def test_bad_inputs_are_refused():

@@ -107,7 +107,8 @@ def test_slam_eval_reproduces_the_reprojection_report(reprojection_run, tmp_path
     for key in ("ate_rmse_m", "are_rmse_deg", "num_pairs"):
         assert again["tracking"][key] == pytest.approx(original["tracking"][key], rel=1e-6)
     assert "| tracked | DERD-Net | F_orig |" in capsys.readouterr().out
-    assert "Where the mean errors come from." in (reprojection_run / "report.md").read_text()
+    report_md = (reprojection_run / "report.md").read_text()
+    assert "Where the mean errors come from." in report_md and "| Observable Err [m] |" in report_md
 
 
 def test_slam_eval_run_dir_shorthand_and_other_alignment(reprojection_run, tmp_path):
