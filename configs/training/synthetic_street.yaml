@@ -13,7 +13,7 @@ data:
   # F_denser (9 / -2): the paper's hyperparameter table lists it, and its pixels include most of
   # F_orig's, so the weights see both pixel sets they are evaluated on (the notebook default is orig).
   # Measured: the shipped command with --filter orig gives, in the default slam-run, F_orig 2.61 m and
-  # F_denser 3.53 m, against 2.57 / 3.01 m when trained on F_denser pixels
+  # F_denser 3.53 m, against 2.57 / 3.01 m when trained on F_denser pixels (both for 12 epochs)
   filter: denser
   max_confidence: 0.0     # each DSI's own maximum: the simulator's ray densities have no measured pin
   num_planes: 100

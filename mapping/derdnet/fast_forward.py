@@ -85,13 +85,13 @@ monocular           49 337    2.9 mm   9.3 cm   259 cm    29.9 % (one pixel; the
 =================== ========= ======== ======== ========= =================================
 
 (one member alone: 2.5-3.2 mm, 13-27 cm, 73-132 cm.) The rows are of earlier weights; on the windows
-at 2.2, 5.8 and 9.5 s the shipped stereo ones give 1.4 mm, 9.7 cm, 64 cm and 3.4 % (36 751 pixels; the
-two stereo weights before them: 1.4 mm, 10.6-12.2 cm, 43-70 cm, 2.0-4.3 %), the shipped multi-pixel
-ones 1.4 mm, 8.5 cm, 40 cm and 2.0 % (122 089 pixels), the shipped monocular ones 1.5 mm, 8.3 cm, 68
-cm and 2.8 % (42 976 pixels). The longer-trained shipped weights answer more sharply than the 3-epoch
-ones (median 1.6-1.8 mm, p99 4.7-6.4 cm, max 18-35 cm), so rounding moves the tail more; on the small
-192x144 test street, off the weights' resolution, the medians are 5.5-15.5 mm. The networks' own error
-against ground truth on those pixels is a median of 0.2-0.9 m.
+at 2.2, 5.8 and 9.5 s the shipped stereo ones (24 epochs) give 1.2 mm, 11.3 cm, 55 cm and 3.2 %
+(30 898 pixels; the three stereo weights before them: 1.4 mm, 9.7-12.2 cm, 43-70 cm, 2.0-4.3 %), the
+shipped multi-pixel ones 1.4 mm, 8.5 cm, 40 cm and 2.0 % (122 089 pixels), the shipped monocular ones
+1.5 mm, 8.3 cm, 68 cm and 2.8 % (42 976 pixels). The longer-trained shipped weights answer more
+sharply than the 3-epoch ones (median 1.6-1.8 mm, p99 4.7-6.4 cm, max 18-35 cm), so rounding moves the
+tail more; on the small 192x144 test street, off the weights' resolution, the medians are 5.5-15.5 mm.
+The networks' own error against ground truth on those pixels is a median of 0.2-0.9 m.
 Speed (``benchmarks/bench_derd.py``, Sapphire Rapids with AMX, 2 shared cores): on the torch-op
 path bf16 is 1.4-1.7x float32; on the compiled CPU path 1.0-1.2x (23.5k against 20-24k Sub-DSIs/s),
 because the float32 recurrence, the same in both, is most of the time; bf16 reaches ~10 % of the

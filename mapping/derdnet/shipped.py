@@ -4,25 +4,26 @@ They were trained on the toolkit's synthetic training drives (``synthetic_street
 streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 m) with::
 
     TWELVE=$(printf 'synthetic_street_train%d ' $(seq 1 12))
-    slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
+    slam-train --config configs/training/synthetic_street.yaml --epochs 24 --lr-schedule cosine \
         --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo
     slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
         --multipixel --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/multipixel
     slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
         --monocular --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/monocular
 
-(Cosine learning rates over 12 epochs instead of the paper's 3 constant ones, which leave the
-synthetic training set underfitted, and twelve street layouts instead of the preset's three: 456k
-samples, 8.9 GB, which training holds once. Each drive is simulated on first use (~2.5 min, then
-cached), each training takes ~30 min on 2 cores. Validation MAE of the members (every 10th DSI of the
-twelve layouts): stereo 1.66 m (even) and 1.57 m (odd), multi-pixel 1.66 / 1.62 m, monocular 2.01 /
-2.01 m. On the held-out synthetic_street, in the default ``slam-run``, the stereo weights give an
-F_orig MAE of 2.57 m against MC-EMVS's 4.00 m (F_denser 3.01 m on 2.6x the points); six layouts gave
-2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against 4.02 m. ``slam-eval
-depth`` over all 98 windows: multi-pixel F_orig 2.82 m on 3.7x MC-EMVS's points (three layouts: 3.23
-m), F_denser 3.16 m; monocular F_orig 3.58 m against EMVS's 5.63 m (three layouts and 20 epochs: 3.91
-m). Stereo weights trained on F_orig pixels instead of F_denser ones (``--filter orig``) gave 2.61 m
-on F_orig and 3.53 m on F_denser.)
+(Cosine learning rates over 24 epochs for stereo and 12 for the other kinds instead of the paper's 3
+constant ones, which leave the synthetic training set underfitted, and twelve street layouts instead of
+the preset's three: 456k samples, 8.9 GB, which training holds once. Each drive is simulated on first
+use (~2.5 min, then cached); a 12-epoch training takes ~30 min on 2 cores, the 24-epoch one ~65 min.
+Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.49 m (even) and 1.43 m
+(odd) (12 epochs: 1.66 / 1.57 m), multi-pixel 1.66 / 1.62 m, monocular 2.01 / 2.01 m. On the held-out
+synthetic_street, in the default ``slam-run``, the stereo weights give an F_orig MAE of 2.44 m against
+MC-EMVS's 4.00 m (F_denser 2.85 m on 2.6x the points); 12 epochs gave 2.57 m (F_denser 3.01 m), six
+layouts 2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against 4.02 m.
+``slam-eval depth`` over all 98 windows: multi-pixel F_orig 2.82 m on 3.7x MC-EMVS's points (three
+layouts: 3.23 m), F_denser 3.16 m; monocular F_orig 3.58 m against EMVS's 5.63 m (three layouts and 20
+epochs: 3.91 m). Stereo weights trained for 12 epochs on F_orig pixels instead of F_denser ones
+(``--filter orig``) gave 2.61 m on F_orig and 3.53 m on F_denser.)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
