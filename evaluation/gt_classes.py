@@ -152,11 +152,12 @@ def class_cells(split: dict[str, dict[str, float | int]], length_scale: float = 
     beyond = split["beyond_range"]
     n = int(beyond["n_points"])
     cells.append(f"{length_scale * float(beyond['floor_m']) * total / n:.3f}" if n else "–")
-    observed = [split[name] for name in OBSERVABLE if int(split[name]["n_points"])]
+    # a split without beside_occluder (an old report) keeps those pixels in Edge: no observable error
+    observed = [split[name] for name in OBSERVABLE if "beside_occluder" in split]
     n_observed = sum(int(c["n_points"]) for c in observed)
-    if "beside_occluder" not in split or not n_observed:
+    if not n_observed:
         return [*cells, "–"]
-    error_sum = sum(float(c["mae_m"]) * int(c["n_points"]) for c in observed)
+    error_sum = sum(float(c["mae_m"]) * int(c["n_points"]) for c in observed if int(c["n_points"]))
     return [*cells, f"{length_scale * error_sum / n_observed:.3f}"]
 
 
