@@ -19,21 +19,39 @@ from sequences.synthetic.scene import (
     street_scene_along,
 )
 
-_ARRAYS = ("kind", "centre", "R_world_prim", "half", "texture", "seed", "octaves", "shade", "light_local")
+_INTEGER_ARRAYS = ("kind", "seed")
+_FLOAT_ARRAYS = ("centre", "R_world_prim", "half", "texture", "octaves", "shade", "light_local")
 
 
-def _digest(scene) -> str:
+def _integer_digest(scene) -> str:
     h = hashlib.sha256()
-    for name in _ARRAYS:
+    for name in _INTEGER_ARRAYS:
         h.update(np.ascontiguousarray(getattr(scene, name)).tobytes())
     return h.hexdigest()[:16]
 
 
-# Recorded with street_scene as it was before it was split into _street_segment (same machine).
+def _weighted_sum(values: np.ndarray) -> tuple[float, float]:
+    """``sum(w * values)`` with fixed pseudo-random weights in [0.5, 1.5], and ``sum(w * |values|)``
+    (its scale). Any change of a value beyond rounding moves it by far more than 1e-12 of the scale;
+    the last-bit differences between CPUs' sin / cos / exp (numpy dispatches them per instruction
+    set) do not, which is why the float arrays are not compared bit for bit."""
+    a = np.asarray(values, np.float64).ravel()
+    w = np.random.default_rng(0).uniform(0.5, 1.5, a.size)
+    return float(np.dot(a, w)), float(np.dot(np.abs(a), w))
+
+
+# The straight street as it was before street_scene was split into _street_segment: recorded with
+# the split code after its arrays had matched the earlier code's bit for bit on one machine.
 _REFERENCE = {
-    0: (487, "26b08d779b06ba47", 45755.93437432093, 2024.1684041614449),
-    7: (480, "243c30e5f2bcb822", 40800.91009773888, 1990.4371474319755),
-}
+    0: (487, "65a194c5f2ac51e6", 45755.93437432093, 2024.1684041614449, {
+        "centre": 47062.13374079265, "R_world_prim": 725.205081481983, "half": 1997.4484047146832,
+        "texture": 3319.047246466871, "octaves": 3906.0901092654185, "shade": -1573.3868307773648,
+        "light_local": 325.9025679445328}),
+    7: (480, "df0dd81edc591d1f", 40800.91009773888, 1990.4371474319755, {
+        "centre": 41451.0784302735, "R_world_prim": 699.0689241168877, "half": 1871.7611761602523,
+        "texture": 3082.914833322212, "octaves": 3796.5628436612556, "shade": -1557.398884040963,
+        "light_local": 302.06386611914843}),
+}  # fmt: skip
 _REFERENCE_RENDERS = [  # 64 x 48, f = 40 px, seed 0: (sum of log intensity, sum of finite depth)
     (((5.0, 0.3, 1.4), (1.0, 0.05, 0.0)), -1758.508098094957, 32236.130071163177),
     (((60.0, -1.0, 1.4), (1.0, -0.3, 0.02)), -2171.9784584753215, 32285.49543571472),
@@ -42,12 +60,15 @@ _REFERENCE_RENDERS = [  # 64 x 48, f = 40 px, seed 0: (sum of log intensity, sum
 
 @pytest.mark.parametrize("seed", sorted(_REFERENCE))
 def test_street_scene_is_unchanged_by_the_segment_refactor(seed):
-    n, digest, centre_sum, half_sum = _REFERENCE[seed]
+    n, digest, centre_sum, half_sum, weighted = _REFERENCE[seed]
     scene = street_scene(seed=seed)
     assert len(scene) == n
+    assert _integer_digest(scene) == digest  # kinds and texture seeds bit for bit
     assert scene.centre.sum() == pytest.approx(centre_sum, rel=1e-13)
     assert scene.half.sum() == pytest.approx(half_sum, rel=1e-13)
-    assert _digest(scene) == digest  # every array bit for bit
+    for name in _FLOAT_ARRAYS:
+        value, scale = _weighted_sum(getattr(scene, name))
+        assert abs(value - weighted[name]) <= 1e-12 * scale, name
 
 
 def test_street_scene_renders_as_before():
