@@ -418,6 +418,7 @@ def train_network(
     index: np.ndarray | None = None,
     progress: bool = True,
     desc: str = "train",
+    init: DerdNet | None = None,
 ) -> TrainResult:
     """Train one DERD-Net on ``train``, keeping the epoch with the lowest loss on ``val``.
 
@@ -429,12 +430,16 @@ def train_network(
             same network bit for bit) without copying their Sub-DSIs; None: all samples.
         progress: show a tqdm bar per epoch with the running loss.
         desc: label of the bar.
+        init: start from (a copy of) these weights instead of the seeded random ones: fine-tuning,
+            or a warm restart of a finished schedule; its radius and outputs must be the samples'.
+            The optimizer starts afresh.
 
     Returns:
         the kept network (eval mode, CPU), its optimizer state and the history.
 
     Raises:
-        InputError: no samples or no ground truth; val samples shaped unlike the training ones.
+        InputError: no samples or no ground truth; val samples shaped unlike the training ones; init
+            shaped unlike the samples.
     """
     config = config or TrainConfig()
     rows = np.arange(len(train)) if index is None else np.asarray(index, np.int64).reshape(-1)
@@ -448,9 +453,14 @@ def train_network(
         val = None
     if val is not None and (val.sub_dsis.shape[1:], val.outputs) != (train.sub_dsis.shape[1:], train.outputs):
         raise InputError("validation samples must have the training samples' Sub-DSI shape and outputs")
+    if init is not None and (init.radius, init.outputs) != (train.radius, train.outputs):
+        raise InputError(
+            f"the initial weights have radius {init.radius} and {init.outputs} output(s), the samples "
+            f"radius {train.radius} and {train.outputs}; start from weights made for these Sub-DSIs"
+        )
     dev = resolve_device(config.device)
     seed_everything(config.seed)
-    net = DerdNet(train.radius, train.outputs).to(dev)
+    net = (DerdNet(train.radius, train.outputs) if init is None else copy.deepcopy(init).cpu()).to(dev)
     optimizer = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     targets = normalise_targets(targets_m, train.zmin_m, train.zmax_m)
     order_rng = torch.Generator().manual_seed(config.seed)  # the data order depends on the seed only
@@ -563,8 +573,10 @@ def train_member(
     config: TrainConfig | None = None,
     *,
     progress: bool = True,
+    init: DerdNet | None = None,
 ) -> tuple[TrainResult, DsiSplit]:
-    """Split ``samples`` for an ensemble member (:func:`split_by_dsi`) and train it.
+    """Split ``samples`` for an ensemble member (:func:`split_by_dsi`) and train it (from ``init``'s
+    weights when given, see :func:`train_network`).
 
     Raises:
         InputError: the member has no training DSIs with ground truth.
@@ -579,7 +591,7 @@ def train_member(
     val = samples.subset(split.val) if split.val.any() else None
     # the member's half of the samples is not copied: gigabytes for a few sequences
     train_rows = np.flatnonzero(split.train)
-    result = train_network(samples, val, config, index=train_rows, progress=progress, desc=member)
+    result = train_network(samples, val, config, index=train_rows, progress=progress, desc=member, init=init)
     result.extra.update(
         member=member,
         train_samples=int(split.train.sum()),

@@ -2,6 +2,13 @@
 
     slam-train --config configs/training/synthetic_street.yaml --out runs/derdnet_street
     slam-train --sequences synthetic_street_train1 --out runs/x --epochs 1 --multipixel
+    slam-train --sequences my_drive --init-weights even_model.pth odd_model.pth --lr 3e-4 --out runs/ft
+
+``--init-weights`` starts each member from a trained checkpoint (ours or an official one) instead of
+random weights: fine-tuning on new data, or a warm restart of a finished learning-rate schedule. One
+checkpoint starts every member; two start the even and the odd member. The checkpoint must be made for
+the samples' Sub-DSIs (radius, outputs, D, depth range and spacing, from its sidecar); the optimizer
+starts afresh.
 
 Writes into ``--out`` (which must not exist yet, or be empty):
 
@@ -21,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import logging
 import sys
@@ -29,13 +37,14 @@ from pathlib import Path
 
 import torch
 
-from core.errors import ConfigError
-from mapping.derdnet.checkpoints import save_checkpoint
+from core.errors import ConfigError, InputError
+from mapping.depth_planes import DepthPlanes
+from mapping.derdnet.checkpoints import DerdNetCheckpoint, load_checkpoint, save_checkpoint
 from mapping.derdnet.inference import resolve_device, thread_limit
-from mapping.derdnet.training import train_member, training_metadata
+from mapping.derdnet.training import TrainingSamples, train_member, training_metadata
 from slam.cli.common import fresh_output_dir, require_new_output_dir, run_cli
 from slam.training_config import TrainingProtocol, load_training_config
-from slam.training_data import SequenceSelection, build_training_samples
+from slam.training_data import SequenceSelection, TrainingDataConfig, build_training_samples
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +79,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--num-planes", type=int, help="D (default 100)")
     parser.add_argument("--max-samples-per-dsi", type=int, help="seeded subset of pixels per DSI")
     parser.add_argument("--member", choices=["even", "odd", "both"], help="members to train (both)")
+    parser.add_argument(
+        "--init-weights",
+        nargs="+",
+        type=Path,
+        metavar="PTH",
+        help="start from these checkpoints: one for every member, or the even and the odd member's",
+    )
     parser.add_argument("--threads", type=int, help="torch / numba threads (default: leave as they are)")
     parser.add_argument("--device", help="cpu, cuda, cuda:N or auto (default cpu)")
     parser.add_argument("--data-root", type=Path, help="folder with real datasets ($DSEC_ROOT / $MVSEC_ROOT)")
@@ -120,12 +136,55 @@ def resolve_protocol(
     return dataclasses.replace(protocol, data=data, training=training, member=member), train, test
 
 
+def load_initial_weights(
+    paths: list[Path] | None, members: list[str], data: TrainingDataConfig
+) -> dict[str, DerdNetCheckpoint]:
+    """The checkpoint each member starts from (``--init-weights``), checked against the data settings
+    that are known before the samples are made: radius, outputs and D."""
+    if not paths:
+        return {}
+    if len(paths) not in (1, len(members)):
+        raise ConfigError(
+            f"--init-weights takes one checkpoint for every member or one per member "
+            f"({' '.join(members)}), got {len(paths)}"
+        )
+    loaded = {path: load_checkpoint(path) for path in dict.fromkeys(paths)}
+    outputs = 9 if data.multipixel else 1
+    for path, checkpoint in loaded.items():
+        md = checkpoint.metadata
+        if (md.radius, md.outputs) != (data.radius, outputs):
+            raise ConfigError(
+                f"--init-weights {path}: made for radius {md.radius} with {md.outputs} output(s), the "
+                f"training data has radius {data.radius} with {outputs}; use --radius / --multipixel "
+                "to match it or start from other weights"
+            )
+        if md.num_planes is not None and md.num_planes != data.num_planes:
+            raise ConfigError(
+                f"--init-weights {path}: trained on D = {md.num_planes} planes, the training DSIs have "
+                f"D = {data.num_planes}; pass --num-planes {md.num_planes} or start from other weights"
+            )
+    chosen = paths * len(members) if len(paths) == 1 else paths
+    return {member: loaded[path] for member, path in zip(members, chosen, strict=True)}
+
+
+def check_initial_range(initial: dict[str, DerdNetCheckpoint], samples: TrainingSamples) -> None:
+    """Refuse initial weights whose depth range or plane spacing differ from the samples' DSIs."""
+    planes = DepthPlanes(samples.zmin_m, samples.zmax_m, samples.num_planes, samples.spacing)
+    for checkpoint in initial.values():
+        try:
+            checkpoint.metadata.check_planes(planes)
+        except InputError as exc:
+            raise InputError(f"--init-weights {checkpoint.source}: {exc}") from exc
+
+
 def _main(argv: list[str] | None) -> int:
     args = parse_args(argv)
     require_new_output_dir(args.out)  # before any work
     protocol, train_sel, test_sel = resolve_protocol(args)
     resolve_device(protocol.training.device)  # a missing CUDA fails now, not after the samples
     members = ["even", "odd"] if protocol.member == "both" else [protocol.member]
+    initial = load_initial_weights(args.init_weights, members, protocol.data)
+    initial_sources = {member: _describe_source(c) for member, c in initial.items()}  # as read now
     progress = not args.no_progress
     t0 = time.perf_counter()
     with fresh_output_dir(args.out) as staging, thread_limit(args.threads):
@@ -140,14 +199,19 @@ def _main(argv: list[str] | None) -> int:
         )
         t_samples = time.perf_counter() - t0
         log.info("%d training samples from %d sequence(s) in %.1f s", len(samples), len(reports), t_samples)
+        check_initial_range(initial, samples)
         names = list(dict.fromkeys(samples.sequences))  # as the sequences name themselves
         results = {}
         for member in members:
-            result, split = train_member(samples, member, protocol.training, progress=progress)
+            start = initial.get(member)
+            result, split = train_member(
+                samples, member, protocol.training, progress=progress, init=start and start.net
+            )
             trained_on = (
                 f"{', '.join(names)}: {protocol.data.modality}, F_{protocol.data.filter}, {member}-indexed "
                 f"DSIs, {result.extra['train_samples']} samples, epoch {result.best_epoch} of "
                 f"{protocol.training.epochs} (lowest validation loss)"
+                + ("" if start is None else f", starting from {Path(start.source).name}")
             )
             extra = {
                 "training": {
@@ -158,6 +222,7 @@ def _main(argv: list[str] | None) -> int:
                     "test_sequences": [s.name for s in test_sel],
                     "split": split.to_json(),
                     "best_epoch": result.best_epoch,
+                    "init_weights": initial_sources.get(member),
                     "history": result.to_json()["history"],
                     "data": dataclasses.asdict(protocol.data),
                     "optimizer": dataclasses.asdict(protocol.training),
@@ -186,6 +251,16 @@ def _main(argv: list[str] | None) -> int:
         print(f"{member}: epoch {best} kept; last epoch train MAE {last['train_mae_m']:.3f} m{val}")
     print(f"wrote {args.out}/ ({', '.join(MEMBER_FILES[m] for m in members)}, training_log.json)")
     return 0
+
+
+def _describe_source(checkpoint: DerdNetCheckpoint) -> dict[str, str]:
+    """Where a member's initial weights came from: the file, its SHA-256 and what it was trained on."""
+    path = Path(checkpoint.source)
+    return {
+        "path": str(path.resolve()),
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "trained_on": checkpoint.metadata.trained_on,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

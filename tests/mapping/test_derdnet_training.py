@@ -252,6 +252,30 @@ def test_training_learns_depth_from_the_peak_plane():
     assert loss == pytest.approx(final, rel=1e-5) and mae_m <= loss * (ZMAX - ZMIN) + 1e-6
 
 
+def test_training_from_initial_weights_starts_where_they_left_off():
+    train, held_out = peak_samples(512, seed=0), peak_samples(256, seed=1)
+    first = train_network(train, None, TrainConfig(epochs=6, batch_size=32, val_every=0), progress=False)
+    before = {k: v.clone() for k, v in first.net.state_dict().items()}
+    # a vanishing learning rate keeps whatever the run starts from
+    still = TrainConfig(epochs=1, batch_size=32, lr=1e-9, weight_decay=0.0, val_every=0)
+    kept = train_network(train, None, still, init=first.net, progress=False)
+    for key, value in before.items():
+        assert torch.allclose(kept.net.state_dict()[key], value, atol=1e-6), key
+        assert torch.equal(first.net.state_dict()[key], value), key  # the initial network is not touched
+    fresh = train_network(train, None, still, progress=False)
+    trained_loss, fresh_loss = evaluate(kept.net, held_out)[0], evaluate(fresh.net, held_out)[0]
+    assert trained_loss < 0.3 * fresh_loss, (trained_loss, fresh_loss)
+    # continuing at a normal rate starts at the trained loss, not at a random network's
+    more = train_network(train, None, TrainConfig(epochs=1, batch_size=32, val_every=0), init=first.net,
+                         progress=False)  # fmt: skip
+    scratch = train_network(train, None, TrainConfig(epochs=1, batch_size=32, val_every=0), progress=False)
+    assert more.history[0].train_loss < 0.5 * scratch.history[0].train_loss
+    with pytest.raises(InputError, match="initial weights have radius 1 and 1 output"):
+        train_network(train, None, still, init=DerdNet(1, 1), progress=False)
+    with pytest.raises(InputError, match="radius 2 and 9 output"):
+        train_network(train, None, still, init=DerdNet(2, 9), progress=False)
+
+
 def test_trained_network_beats_argmax_when_the_centre_is_misleading():
     train = peak_samples(1024, seed=0, distractors=True)
     held_out = peak_samples(256, seed=1, distractors=True)

@@ -1,12 +1,13 @@
 """``slam-train`` end to end on a small simulated street: both ensemble members, their sidecars and the
 training log; an existing --out is refused."""
 
+import hashlib
 import json
 
 import numpy as np
 import torch
 
-from mapping.derdnet import DerdNet, load_checkpoint
+from mapping.derdnet import DerdNet, DerdNetMetadata, load_checkpoint, save_checkpoint
 from slam.cli.train import main
 
 torch.set_num_threads(1)
@@ -80,3 +81,63 @@ def test_slam_train_with_a_preset_and_overrides(small_street_root, tmp_path):
     cap = log["protocol"]["data"]["max_samples_per_dsi"]
     assert 0 < log["samples"]["total"] <= 3 * cap  # the preset's per-DSI cap applies
     assert log["members"]["odd"]["history"][0]["steps"] == 1
+
+
+def _quick(root, out, *more):
+    return ["--sequences", str(root), "--out", str(out), "--epochs", "1", "--batch-size", "8",
+            "--max-batches", "2", "--num-planes", "40", "--val-every", "0", "--threads", "1",
+            "--no-progress", *more]  # fmt: skip
+
+
+def test_slam_train_starts_from_initial_weights(small_street_root, tmp_path):
+    first = tmp_path / "first"
+    assert main(_quick(small_street_root, first)) == 0
+    even, odd = first / "even_model.pth", first / "odd_model.pth"
+    # a vanishing rate keeps what each member starts from: one checkpoint for both, or one each
+    still = ["--lr", "1e-9", "--weight-decay", "0"]
+    one, swapped = tmp_path / "one", tmp_path / "swapped"
+    assert main(_quick(small_street_root, one, "--init-weights", str(even), *still)) == 0
+    assert main(_quick(small_street_root, swapped, "--init-weights", str(odd), str(even), *still)) == 0
+    for out, starts in [(one, {"even": even, "odd": even}), (swapped, {"even": odd, "odd": even})]:
+        for member, start in starts.items():
+            ckpt = load_checkpoint(out / f"{member}_model.pth")
+            initial = load_checkpoint(start).net.state_dict()
+            for key, value in initial.items():
+                assert torch.allclose(ckpt.net.state_dict()[key], value, atol=1e-6), (out.name, member, key)
+            recorded = ckpt.metadata.extra["training"]["init_weights"]
+            assert recorded["path"] == str(start.resolve())
+            assert recorded["sha256"] == hashlib.sha256(start.read_bytes()).hexdigest()
+            assert f"starting from {start.name}" in ckpt.metadata.trained_on
+    assert load_checkpoint(even).metadata.extra["training"]["init_weights"] is None
+    differs = (
+        load_checkpoint(even).net.state_dict()["gru.weight_hh_l0"]
+        - load_checkpoint(odd).net.state_dict()["gru.weight_hh_l0"]
+    )
+    assert differs.abs().max() > 1e-4  # the members differ, so the swap above is visible
+
+
+def _refused(args, out, capsys, *words):
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert all(w in err for w in words), err
+    assert not out.exists() and not list(out.parent.glob(f".{out.name}*"))
+
+
+def test_slam_train_refuses_initial_weights_made_for_other_data(small_street_root, tmp_path, capsys):
+    net = DerdNet(3, 1)
+    single = save_checkpoint(tmp_path / "single.pth", net, DerdNetMetadata(num_planes=40, zmin_m=4.0,
+                             zmax_m=50.0, spacing="inverse"))  # fmt: skip
+    out = tmp_path / "out"
+    _refused(_quick(small_street_root, out, "--init-weights", str(single), str(single), str(single)), out,
+             capsys, "--init-weights", "one per member (even odd), got 3")  # fmt: skip
+    _refused(_quick(small_street_root, out, "--multipixel", "--init-weights", str(single)), out, capsys,
+             "single.pth", "radius 3 with 1 output(s)", "radius 3 with 9")  # fmt: skip
+    other_d = save_checkpoint(tmp_path / "d30.pth", net, DerdNetMetadata(num_planes=30))
+    _refused(_quick(small_street_root, out, "--init-weights", str(other_d)), out, capsys,
+             "d30.pth", "D = 30", "D = 40", "--num-planes 30")  # fmt: skip
+    indoor = save_checkpoint(tmp_path / "indoor.pth", net, DerdNetMetadata(num_planes=40, zmin_m=1.0,
+                             zmax_m=6.5))  # fmt: skip
+    _refused(_quick(small_street_root, out, "--init-weights", str(indoor)), out, capsys,
+             "indoor.pth", "1-6.5 m", "4-50 m")  # fmt: skip
+    _refused(_quick(small_street_root, out, "--init-weights", str(tmp_path / "missing.pth")), out, capsys,
+             "missing.pth", "does not exist")  # fmt: skip
