@@ -205,7 +205,11 @@ def _main(argv: list[str] | None) -> int:
         for member in members:
             start = initial.get(member)
             result, split = train_member(
-                samples, member, protocol.training, progress=progress, init=start and start.net
+                samples,
+                member,
+                protocol.training,
+                progress=progress,
+                init=None if start is None else start.net,
             )
             trained_on = (
                 f"{', '.join(names)}: {protocol.data.modality}, F_{protocol.data.filter}, {member}-indexed "
