@@ -3,7 +3,8 @@
 All in one run, variants interleaved per repeat (the cores may be shared), medians reported:
 
 * the float32 and bfloat16 matmul peaks: ``torch.mm`` of two 2048x2048 matrices of that dtype with
-  the same thread count (bfloat16: oneDNN, AMX where the CPU has it);
+  the same thread count (bfloat16: oneDNN, AMX where the CPU has it; 512x512 where the CPU has
+  neither AVX512-BF16 nor AMX, whose emulated bf16 would take minutes at 2048);
 * Sub-DSIs per second of the fast forward (:class:`FastDerdNet`) for a single-pixel and a
   multi-pixel network (``--planes`` x 7x7 random Sub-DSIs, ``--batch`` per call), in float32 and
   with ``precision="bfloat16"``, of the same fast forward as torch ops (``compiled=False``: the GPU
@@ -55,11 +56,12 @@ from mapping.derdnet import (
     predict_depth,
     predict_normalised,
 )
-from mapping.derdnet.fast_forward import FastDerdNet
+from mapping.derdnet.fast_forward import FastDerdNet, cpu_has_native_bfloat16
 from mapping.derdnet.inference import thread_limit
 from mapping.pixel_selection import confidence_and_argmax
 
 PEAK_SIZE = 2048
+PEAK_SIZE_EMULATED_BF16 = 512  # an emulated bf16 2048^3 matmul takes minutes (~0.7 GFLOP/s)
 MAP_PIXELS = 500
 PAUSE_S = 0.02  # before each timed call: lets OpenMP threads of the previous case stop spinning
 
@@ -157,7 +159,9 @@ def main() -> None:
     }
     a = torch.randn(PEAK_SIZE, PEAK_SIZE)
     b = torch.randn(PEAK_SIZE, PEAK_SIZE)
-    a16, b16 = a.bfloat16(), b.bfloat16()
+    bf16_native = cpu_has_native_bfloat16()
+    peak16_size = PEAK_SIZE if bf16_native else PEAK_SIZE_EMULATED_BF16
+    a16, b16 = a[:peak16_size, :peak16_size].bfloat16(), b[:peak16_size, :peak16_size].bfloat16()
     times: dict[str, list[float]] = {k: [] for k in cases}
     cpu: dict[str, list[float]] = {k: [] for k in cases}
     with thread_limit(args.threads), torch.inference_mode():
@@ -187,7 +191,8 @@ def main() -> None:
     med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
 
     peak = 2 * PEAK_SIZE**3 / med["peak"] / 1e9
-    peak16 = 2 * PEAK_SIZE**3 / med["peak_bf16"] / 1e9
+    peak16 = 2 * peak16_size**3 / med["peak_bf16"] / 1e9
+    emulated = "" if bf16_native else f" (emulated, {peak16_size}^3: no AVX512-BF16 / AMX)"
     flops1 = model_flops(args.planes, outputs=1)
     flops9 = model_flops(args.planes, outputs=9)
     rate1, rate9 = args.batch / med["fast_single"], args.batch / med["fast_multi"]
@@ -201,8 +206,8 @@ def main() -> None:
         runs = " ".join(f"{t * 1e3:.1f}" for t in v)
         print(f"{name:14s} median {med[name] * 1e3:9.2f} ms (CPU {med_cpu[name] * 1e3:9.2f} ms) runs {runs}")
     print(
-        f"peak {peak:.1f} GFLOP/s, bf16 {peak16:.1f}; MFLOP per Sub-DSI {flops1 / 1e6:.3f} (single), "
-        f"{flops9 / 1e6:.3f} (multi)"
+        f"peak {peak:.1f} GFLOP/s, bf16 {peak16:.1f}{emulated}; MFLOP per Sub-DSI "
+        f"{flops1 / 1e6:.3f} (single), {flops9 / 1e6:.3f} (multi)"
     )
     print(
         f"single: {rate1:.0f} Sub-DSIs/s = {gflops1:.1f} GFLOP/s ({gflops1 / peak:.0%}); torch ops "
@@ -273,7 +278,9 @@ def main() -> None:
         "speedup_bf16_multipixel": round(rate9_16 / rate9, 2),
         "gflop_per_s_bf16": round(gflops1_16, 1),
         "gflop_per_s_multipixel_bf16": round(gflops9_16, 1),
+        "bf16_native": bf16_native,
         "bf16_matmul_peak_gflop_per_s": round(peak16, 1),
+        "bf16_matmul_peak_size": peak16_size,
         "fraction_of_matmul_peak_bf16": round(gflops1_16 / peak, 3),
         "fraction_of_matmul_peak_multipixel_bf16": round(gflops9_16 / peak, 3),
         "fraction_of_bf16_matmul_peak": round(gflops1_16 / peak16, 4),

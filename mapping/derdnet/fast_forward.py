@@ -85,8 +85,9 @@ monocular           49 337    2.9 mm   9.3 cm   259 cm    29.9 % (one pixel; the
 =================== ========= ======== ======== ========= =================================
 
 (one member alone: 2.5-3.2 mm, 13-27 cm, 73-132 cm.) The rows are of earlier weights; on the windows
-at 2.2, 5.8 and 9.5 s the shipped stereo ones (24 epochs) give 1.2 mm, 11.3 cm, 55 cm and 3.2 %
-(30 898 pixels; the three stereo weights before them: 1.4 mm, 9.7-12.2 cm, 43-70 cm, 2.0-4.3 %), the
+at 2.2, 5.8 and 9.5 s (``benchmarks/bench_bf16_accuracy.py``) the shipped stereo ones (24 epochs
+and a 6-epoch restart) give 1.3 mm, 11.4 cm, 71 cm and 3.1 % (30 898 pixels; the four stereo weights
+before them: 1.2-1.4 mm, 9.7-12.2 cm, 43-70 cm, 2.0-4.3 %), the
 shipped multi-pixel ones 1.4 mm, 8.5 cm, 40 cm and 2.0 % (122 089 pixels), the shipped monocular ones
 1.5 mm, 8.3 cm, 68 cm and 2.8 % (42 976 pixels). The longer-trained shipped weights answer more
 sharply than the 3-epoch ones (median 1.6-1.8 mm, p99 4.7-6.4 cm, max 18-35 cm), so rounding moves the
@@ -103,6 +104,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import warnings
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -124,6 +126,32 @@ CHUNK_STEPS = 8  # GRU steps whose input projections are computed together: 128 
 PRECISIONS = ("float32", "bfloat16")
 
 _INTRA_OP_LOCK = threading.Lock()  # one tiled call at a time changes torch's (process-wide) thread count
+
+
+def cpu_has_native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (AVX512-BF16 or AMX); unknown counts as yes.
+
+    Without it oneDNN emulates bfloat16 GEMMs: measured on an AVX2-only EPYC, a 512x512 bf16 matmul
+    ran at 0.74 GFLOP/s against 22 GFLOP/s in float32, and the bfloat16 fast forward at 446 against
+    4158 Sub-DSIs/s.
+    """
+    probes = [
+        getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    ]
+    if any(probe is None for probe in probes):
+        return True
+    return any(probe() for probe in probes)
+
+
+def warn_if_slow_bfloat16(precision: str, device: torch.device) -> None:
+    """A RuntimeWarning when bfloat16 would run emulated, ~10x slower than float32 (same results)."""
+    if precision == "bfloat16" and device.type == "cpu" and not cpu_has_native_bfloat16():
+        warnings.warn(
+            "precision 'bfloat16' on this CPU (no AVX512-BF16 or AMX) is emulated and runs ~10x slower "
+            "than 'float32'; use --precision float32 (the default) here",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def check_precision(precision: object) -> str:
@@ -321,6 +349,7 @@ class FastDerdNet:
         if compiled and not on_cpu:
             raise ConfigError(f"compiled=True runs on the CPU only, not on {self.device}; use compiled=None")
         self.compiled = on_cpu if compiled is None else bool(compiled)
+        warn_if_slow_bfloat16(self.precision, self.device)
         with torch.no_grad():
             self._members = [_pack_cached(n, self.device, self.precision) for n in nets]
         float32_compiled = self.compiled and self.precision == "float32"

@@ -5,7 +5,10 @@ streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 
 
     TWELVE=$(printf 'synthetic_street_train%d ' $(seq 1 12))
     slam-train --config configs/training/synthetic_street.yaml --epochs 24 --lr-schedule cosine \
-        --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo
+        --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo24
+    slam-train --config configs/training/synthetic_street.yaml --epochs 6 --lr 3e-4 --lr-schedule cosine \
+        --seed 1 --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo \
+        --init-weights runs/derdnet/stereo24/even_model.pth runs/derdnet/stereo24/odd_model.pth
     slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
         --multipixel --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/multipixel
     slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
@@ -13,13 +16,19 @@ streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 
 
 (Cosine learning rates over 24 epochs for stereo and 12 for the other kinds instead of the paper's 3
 constant ones, which leave the synthetic training set underfitted, and twelve street layouts instead of
-the preset's three: 456k samples, 8.9 GB, which training holds once. Each drive is simulated on first
-use (~2.5 min, then cached); a 12-epoch training takes ~30 min on 2 cores, the 24-epoch one ~65 min.
-Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.49 m (even) and 1.43 m
-(odd) (12 epochs: 1.66 / 1.57 m), multi-pixel 1.66 / 1.62 m, monocular 2.01 / 2.01 m. On the held-out
-synthetic_street, in the default ``slam-run``, the stereo weights give an F_orig MAE of 2.44 m against
-MC-EMVS's 4.00 m (F_denser 2.85 m on 2.6x the points); 12 epochs gave 2.57 m (F_denser 3.01 m), six
-layouts 2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against 4.02 m.
+the preset's three: 456k samples, 8.9 GB, which training holds once. The stereo weights then restart
+for 6 epochs at a lower rate (a warm restart) on another 1000 pixels of each DSI (``--seed 1``; the
+24 epochs had fitted their own pixels to 1.13 m against 1.49 m on validation); the validation DSIs are
+the same, so the restart sees none of them. The shipped restart started from the then-shipped
+24-epoch files, which the sidecars' ``init_weights`` name with their SHA-256. Each drive is simulated
+on first use (~2.5 min, then cached); on 2 Sapphire Rapids cores a 12-epoch training takes ~30 min,
+the 24-epoch one ~65 min (an AVX2-only EPYC takes ~3x as long: the 6-epoch restart, 1 h 22 min).
+Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.42 m (even) and 1.42 m
+(odd) (before the restart 1.49 / 1.43 m, 12 epochs: 1.66 / 1.57 m), multi-pixel 1.66 / 1.62 m,
+monocular 2.01 / 2.01 m. On the held-out synthetic_street, in the default ``slam-run``, the stereo
+weights give an F_orig MAE of 2.41 m against MC-EMVS's 4.00 m (F_denser 2.81 m on 2.6x the points);
+before the restart 2.44 m (F_denser 2.85 m), 12 epochs gave 2.57 m (F_denser 3.01 m), six layouts
+2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against 4.02 m.
 ``slam-eval depth`` over all 98 windows: multi-pixel F_orig 2.82 m on 3.7x MC-EMVS's points (three
 layouts: 3.23 m), F_denser 3.16 m; monocular F_orig 3.58 m against EMVS's 5.63 m (three layouts and 20
 epochs: 3.91 m). Stereo weights trained for 12 epochs on F_orig pixels instead of F_denser ones
@@ -32,6 +41,7 @@ copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weigh
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from importlib import resources
 from pathlib import Path
@@ -40,7 +50,7 @@ from typing import Literal
 import torch
 
 from core.errors import ConfigError
-from mapping.derdnet.checkpoints import load_checkpoint, save_checkpoint, sidecar_path
+from mapping.derdnet.checkpoints import DerdNetMetadata, load_checkpoint, save_checkpoint, sidecar_path
 
 WeightKind = Literal["stereo", "monocular", "multipixel"]
 KINDS: tuple[WeightKind, ...] = ("stereo", "monocular", "multipixel")
@@ -78,9 +88,30 @@ def install_from_runs(
                 raise ConfigError(f"{source} not found: train the {kind} ensemble first (see this module)")
             checkpoint = load_checkpoint(source)
             target = destination / f"{kind}_{member}.pth"
-            save_checkpoint(target, checkpoint.net, checkpoint.metadata)  # no optimizer state
+            metadata = _without_local_paths(checkpoint.metadata)
+            save_checkpoint(target, checkpoint.net, metadata)  # no optimizer state
             written.append(target)
     return written
+
+
+def _without_local_paths(metadata: DerdNetMetadata) -> DerdNetMetadata:
+    """The metadata with a warm start's source path relative to the package, if it lies inside it.
+
+    ``slam-train --init-weights`` records the absolute path of the starting checkpoint; for weights
+    that ship, the package-relative one (``mapping/derdnet/weights/stereo_even.pth``) is the path the
+    documented command uses, and no path of the machine that trained them is shipped. The SHA-256
+    still identifies the file.
+    """
+    training = metadata.extra.get("training")
+    source = (training or {}).get("init_weights")
+    if not source:
+        return metadata
+    package_root = Path(str(resources.files("mapping"))).resolve().parent
+    path = Path(source["path"])
+    if not path.is_relative_to(package_root):
+        return metadata
+    training = {**training, "init_weights": {**source, "path": path.relative_to(package_root).as_posix()}}
+    return dataclasses.replace(metadata, extra={**metadata.extra, "training": training})
 
 
 def main(argv: list[str] | None = None) -> int:

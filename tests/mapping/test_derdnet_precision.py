@@ -1,5 +1,6 @@
 """DERD-Net inference precision: float32 unchanged, the bfloat16 option, its validation and accuracy."""
 
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -75,6 +76,25 @@ def test_bfloat16_needs_the_fast_forward():
     assert PRECISIONS == ("float32", "bfloat16")
     assert ComparisonConfig().precision == "float32"
     assert replace(ComparisonConfig(), precision="bfloat16").precision == "bfloat16"
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_bfloat16_warns_where_the_cpu_would_emulate_it(monkeypatch, native):
+    monkeypatch.setattr(ff, "cpu_has_native_bfloat16", lambda: native)
+    net = DerdNet(3, 1).eval()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        FastDerdNet(net, precision="bfloat16")
+        FastDerdNet(net)  # float32 never warns
+    messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    assert messages == ([] if native else [messages[0]])
+    if not native:
+        assert "emulated" in messages[0] and "--precision float32" in messages[0]
+
+
+def test_native_bfloat16_probe_answers_for_this_cpu():
+    probes = (torch.cpu._is_avx512_bf16_supported(), torch.cpu._is_amx_tile_supported())
+    assert ff.cpu_has_native_bfloat16() is any(probes)
 
 
 # --- the bfloat16 path ------------------------------------------------------------------------------
@@ -179,9 +199,10 @@ def street_window(small_street_root):
 @pytest.mark.parametrize("kind", ["stereo", "multipixel", "monocular"])
 def test_bfloat16_depth_stays_within_centimetres_of_float32_on_a_real_dsi(street_window, kind):
     # Tolerances from the measurements in the fast_forward docstring (640x480 windows: median 2-3 mm,
-    # p99 9-16 cm, max 0.4-2.6 m; this 192x144 window: median 5.5-15.5 mm, p99 15-28 cm, max 53-84 cm),
-    # with a margin for other CPUs: the median stays far below the networks' own median error against
-    # ground truth (0.2-0.9 m).
+    # p99 9-16 cm, max 0.4-2.6 m; this 192x144 window: median 5.5-15.5 mm, p99 15-29 cm, max 0.34-1.67 m,
+    # the 1.67 m of the restarted stereo weights at one pixel 39 m away, 4.3 % of its depth and half
+    # a plane step there), with a margin for other CPUs: the median stays far below the networks' own
+    # median error against ground truth (0.2-0.9 m).
     dsi = street_window.per_camera["left"] if kind == "monocular" else street_window.fused
     models = [load_checkpoint(p) for p in shipped_checkpoint_paths(kind)]
     mask = selection_mask(dsi.votes, pixel_filter("denser", "dsec"))
@@ -191,7 +212,7 @@ def test_bfloat16_depth_stays_within_centimetres_of_float32_on_a_real_dsi(street
     np.testing.assert_array_equal(approx.confidence, exact.confidence)
     diff = np.abs(approx.depth_m - exact.depth_m)[exact.mask]
     assert diff.size > 500
-    assert 0 < np.max(diff) <= 1.5
+    assert 0 < np.max(diff) <= 2.5
     assert np.quantile(diff, 0.99) <= 0.4
     assert np.median(diff) <= 0.025
     rows, cols = selected_pixels(mask, 3)
@@ -199,7 +220,7 @@ def test_bfloat16_depth_stays_within_centimetres_of_float32_on_a_real_dsi(street
         predict_normalised(extract_sub_dsis(dsi.votes, rows, cols, 3), models, precision=p)
         for p in PRECISIONS
     ]
-    assert np.max(np.abs(normalised[1] - normalised[0])) <= 1.5 / 46  # the same bound, normalised
+    assert np.max(np.abs(normalised[1] - normalised[0])) <= 2.5 / 46  # the same bound, normalised
 
 
 @pytest.mark.parametrize("kind", ["stereo", "multipixel", "monocular"])

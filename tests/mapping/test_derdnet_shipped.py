@@ -1,5 +1,7 @@
 """Shipped weights: installed from training runs without optimizer state, found by kind."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -33,6 +35,32 @@ def test_install_strips_the_optimizer_and_keeps_weights(tmp_path, monkeypatch):
     for key, value in load_checkpoint(even).net.state_dict().items():
         assert torch.equal(value, original[key]), key
     assert load_checkpoint(odd).metadata.zmax_m == 50.0
+
+
+def test_install_ships_a_warm_start_source_inside_the_package_by_its_package_path(tmp_path, monkeypatch):
+    runs, weights = tmp_path / "runs", tmp_path / "weights"
+    weights.mkdir()
+    fake_runs(runs)
+    inside = shipped.weights_folder().resolve() / "stereo_even.pth"
+    outside = tmp_path / "elsewhere" / "stereo_odd.pth"
+    for member, start in (("even", inside), ("odd", outside)):
+        path = runs / "stereo" / f"{member}_model.pth"
+        checkpoint = load_checkpoint(path)
+        source = {"path": str(start), "sha256": "ab" * 32, "trained_on": "an earlier run"}
+        meta = dataclasses.replace(checkpoint.metadata, extra={"training": {"init_weights": source}})
+        save_checkpoint(path, checkpoint.net, meta)
+    monkeypatch.setattr(shipped, "weights_folder", lambda: weights)
+    shipped.install_from_runs(runs, kinds=("stereo",))
+    even, odd = (
+        load_checkpoint(p).metadata.extra["training"]["init_weights"]
+        for p in (weights / "stereo_even.pth", weights / "stereo_odd.pth")
+    )
+    assert even == {
+        "path": "mapping/derdnet/weights/stereo_even.pth",
+        "sha256": "ab" * 32,
+        "trained_on": "an earlier run",
+    }
+    assert odd["path"] == str(outside)  # a user's own file keeps its absolute path
 
 
 def test_missing_weights_are_a_config_error(tmp_path, monkeypatch):
