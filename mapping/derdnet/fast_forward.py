@@ -96,8 +96,10 @@ The networks' own error against ground truth on those pixels is a median of 0.2-
 Speed (``benchmarks/bench_derd.py``, Sapphire Rapids with AMX, 2 shared cores): on the torch-op
 path bf16 is 1.4-1.7x float32; on the compiled CPU path 1.0-1.2x (23.5k against 20-24k Sub-DSIs/s),
 because the float32 recurrence, the same in both, is most of the time; bf16 reaches ~10 % of the
-bf16 matmul peak. On a GPU the torch ops run (a torch-op row layout instead of the
-compiled one); untested here for want of a GPU.
+bf16 matmul peak. On an AVX2-only EPYC (no AVX512-BF16, no AMX: oneDNN emulates bf16) bf16 is
+0.14x float32 (391 against 2811 Sub-DSIs/s; a 512x512 bf16 matmul at 0.8 GFLOP/s against a float32
+peak of 24.3), so :class:`FastDerdNet` warns there (:func:`cpu_has_native_bfloat16`). On a GPU the
+torch ops run (a torch-op row layout instead of the compiled one); untested here for want of a GPU.
 """
 
 from __future__ import annotations
@@ -131,9 +133,9 @@ _INTRA_OP_LOCK = threading.Lock()  # one tiled call at a time changes torch's (p
 def cpu_has_native_bfloat16() -> bool:
     """Whether this CPU multiplies bfloat16 in hardware (AVX512-BF16 or AMX); unknown counts as yes.
 
-    Without it oneDNN emulates bfloat16 GEMMs: measured on an AVX2-only EPYC, a 512x512 bf16 matmul
-    ran at 0.74 GFLOP/s against 22 GFLOP/s in float32, and the bfloat16 fast forward at 446 against
-    4158 Sub-DSIs/s.
+    Without it oneDNN emulates bfloat16 GEMMs: on an AVX2-only EPYC (``benchmarks/bench_derd.py``) a
+    512x512 bf16 matmul ran at 0.8 GFLOP/s against a 24.3 GFLOP/s float32 peak, and the bfloat16 fast
+    forward at 391 against 2811 Sub-DSIs/s in float32.
     """
     probes = [
         getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
@@ -144,7 +146,7 @@ def cpu_has_native_bfloat16() -> bool:
 
 
 def warn_if_slow_bfloat16(precision: str, device: torch.device) -> None:
-    """A RuntimeWarning when bfloat16 would run emulated, ~10x slower than float32 (same results)."""
+    """A RuntimeWarning when this CPU would emulate bfloat16 GEMMs (~10x slower than float32)."""
     if precision == "bfloat16" and device.type == "cpu" and not cpu_has_native_bfloat16():
         warnings.warn(
             "precision 'bfloat16' on this CPU (no AVX512-BF16 or AMX) is emulated and runs ~10x slower "
