@@ -18,11 +18,12 @@ streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 
 constant ones, which leave the synthetic training set underfitted, and twelve street layouts instead of
 the preset's three: 456k samples, 8.9 GB, which training holds once. The stereo weights then restart
 for 6 epochs at a lower rate (a warm restart) on another 1000 pixels of each DSI (``--seed 1``; the
-24 epochs had fitted their own pixels to 1.13 m against 1.49 m on validation); the validation DSIs are
-the same, so the restart sees none of them. The shipped restart started from the then-shipped
-24-epoch files, which the sidecars' ``init_weights`` name with their SHA-256. Each drive is simulated
-on first use (~2.5 min, then cached); on 2 Sapphire Rapids cores a 12-epoch training takes ~30 min,
-the 24-epoch one ~65 min (an AVX2-only EPYC takes ~3x as long: the 6-epoch restart, 1 h 22 min).
+24 epochs had fitted their own pixels to 1.13 / 1.09 m against 1.49 / 1.43 m on validation); the
+validation DSIs are the same, so the restart sees none of them. The shipped restart started from the
+then-shipped 24-epoch files, which the sidecars' ``init_weights`` name with their SHA-256. Each drive
+is simulated on first use (~2.5 min, then cached); on 2 Sapphire Rapids cores a 12-epoch training
+takes ~30 min, the 24-epoch one ~65 min (an AVX2-only EPYC takes ~3x as long: the 6-epoch restart,
+1 h 22 min).
 Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.42 m (even) and 1.42 m
 (odd) (before the restart 1.49 / 1.43 m, 12 epochs: 1.66 / 1.57 m), multi-pixel 1.66 / 1.62 m,
 monocular 2.01 / 2.01 m. On the held-out synthetic_street, in the default ``slam-run``, the stereo
@@ -97,10 +98,10 @@ def install_from_runs(
 def _without_local_paths(metadata: DerdNetMetadata) -> DerdNetMetadata:
     """The metadata with a warm start's source path relative to the package, if it lies inside it.
 
-    ``slam-train --init-weights`` records the absolute path of the starting checkpoint; for weights
-    that ship, the package-relative one (``mapping/derdnet/weights/stereo_even.pth``) is the path the
-    documented command uses, and no path of the machine that trained them is shipped. The SHA-256
-    still identifies the file.
+    ``slam-train --init-weights`` records the absolute path of the starting checkpoint; weights that
+    ship record a start from the package's own weights by its package path
+    (``mapping/derdnet/weights/stereo_even.pth``), so no path of the training machine ships. The
+    SHA-256 still identifies the file.
     """
     training = metadata.extra.get("training")
     source = (training or {}).get("init_weights")

@@ -87,9 +87,8 @@ def test_bfloat16_warns_where_the_cpu_would_emulate_it(monkeypatch, native):
         FastDerdNet(net, precision="bfloat16")
         FastDerdNet(net)  # float32 never warns
     messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
-    assert messages == ([] if native else [messages[0]])
-    if not native:
-        assert "emulated" in messages[0] and "--precision float32" in messages[0]
+    assert len(messages) == (0 if native else 1)
+    assert all("emulated" in m and "--precision float32" in m for m in messages)
 
 
 def test_native_bfloat16_probe_answers_for_this_cpu():
