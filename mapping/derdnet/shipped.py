@@ -10,30 +10,34 @@ streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 
         --seed 1 --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo \
         --init-weights runs/derdnet/stereo24/even_model.pth runs/derdnet/stereo24/odd_model.pth
     slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
-        --multipixel --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/multipixel
+        --multipixel --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/multipixel12
+    slam-train --config configs/training/synthetic_street.yaml --epochs 6 --lr 3e-4 --lr-schedule cosine \
+        --seed 1 --multipixel --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/multipixel \
+        --init-weights runs/derdnet/multipixel12/even_model.pth runs/derdnet/multipixel12/odd_model.pth
     slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
         --monocular --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/monocular
 
 (Cosine learning rates over 24 epochs for stereo and 12 for the other kinds instead of the paper's 3
 constant ones, which leave the synthetic training set underfitted, and twelve street layouts instead of
-the preset's three: 456k samples, 8.9 GB, which training holds once. The stereo weights then restart
-for 6 epochs at a lower rate (a warm restart) on another 1000 pixels of each DSI (``--seed 1``; the
-24 epochs had fitted their own pixels to 1.13 / 1.09 m against 1.49 / 1.43 m on validation); the
-validation DSIs are the same, so the restart sees none of them. The shipped restart started from the
-then-shipped 24-epoch files, which the sidecars' ``init_weights`` name with their SHA-256. Each drive
-is simulated on first use (~2.5 min, then cached); on 2 Sapphire Rapids cores a 12-epoch training
-takes ~30 min, the 24-epoch one ~65 min (an AVX2-only EPYC takes ~3x as long: the 6-epoch restart,
-1 h 22 min).
+the preset's three: 456k samples, 8.9 GB, which training holds once. The stereo and multi-pixel weights
+then restart for 6 epochs at a lower rate (a warm restart) on another 1000 pixels of each DSI
+(``--seed 1``; the 24 stereo epochs had fitted their own pixels to 1.13 / 1.09 m against 1.49 / 1.43 m
+on validation); the validation DSIs are the same, so the restarts see none of them. The shipped restarts
+started from the then-shipped 24- and 12-epoch files, which the sidecars' ``init_weights`` name with
+their SHA-256. Each drive is simulated on first use (~2.5 min, then cached); on 2 Sapphire Rapids cores
+a 12-epoch training takes ~30 min, the 24-epoch one ~65 min (an AVX2-only EPYC takes ~2-3x as long: the
+6-epoch restarts took 1 h 22 min for stereo and 1 h 7 min for multi-pixel).
 Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.42 m (even) and 1.42 m
-(odd) (before the restart 1.49 / 1.43 m, 12 epochs: 1.66 / 1.57 m), multi-pixel 1.66 / 1.62 m,
-monocular 2.01 / 2.01 m. On the held-out synthetic_street, in the default ``slam-run``, the stereo
-weights give an F_orig MAE of 2.41 m against MC-EMVS's 4.00 m (F_denser 2.81 m on 2.6x the points);
-before the restart 2.44 m (F_denser 2.85 m), 12 epochs gave 2.57 m (F_denser 3.01 m), six layouts
-2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against 4.02 m.
-``slam-eval depth`` over all 98 windows: multi-pixel F_orig 2.82 m on 3.7x MC-EMVS's points (three
-layouts: 3.23 m), F_denser 3.16 m; monocular F_orig 3.58 m against EMVS's 5.63 m (three layouts and 20
-epochs: 3.91 m). Stereo weights trained for 12 epochs on F_orig pixels instead of F_denser ones
-(``--filter orig``) gave 2.61 m on F_orig and 3.53 m on F_denser.)
+(odd) (before the restart 1.49 / 1.43 m, 12 epochs: 1.66 / 1.57 m), multi-pixel 1.57 / 1.59 m (before
+the restart 1.66 / 1.62 m), monocular 2.01 / 2.01 m. On the held-out synthetic_street, in the default
+``slam-run``, the stereo weights give an F_orig MAE of 2.41 m against MC-EMVS's 4.00 m (F_denser 2.81 m
+on 2.6x the points); before the restart 2.44 m (F_denser 2.85 m), 12 epochs gave 2.57 m (F_denser
+3.01 m), six layouts 2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against
+4.02 m. ``slam-eval depth`` over all 98 windows: multi-pixel F_orig 2.76 m against MC-EMVS's 3.99 m, on
+3.7x its points (before the restart 2.82 m, three layouts: 3.23 m), F_denser 3.09 m (before the restart
+3.16 m); monocular F_orig 3.58 m against EMVS's 5.63 m (three layouts and 20 epochs: 3.91 m). Stereo
+weights trained for 12 epochs on F_orig pixels instead of F_denser ones (``--filter orig``) gave 2.61 m
+on F_orig and 3.53 m on F_denser.)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
