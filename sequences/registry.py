@@ -35,10 +35,10 @@ SYNTHETIC: dict[str, SyntheticSequenceSpec] = {
     "synthetic_street": SyntheticSequenceSpec(**_STREET, duration_s=10.0, seed=0),
     # Training data: other seeds give other street layouts and drives. 4 s each: three drives give
     # about 120 DSIs (~120k Sub-DSIs at 1000 per DSI), the size of the paper's training sets (the
-    # shipped weights' protocol); train4..12 are more layouts for larger training sets.
+    # shipped weights' protocol); train4..24 are more layouts for larger training sets.
     **{
         f"synthetic_street_train{i}": SyntheticSequenceSpec(**_STREET, duration_s=4.0, seed=100 + i)
-        for i in range(1, 13)
+        for i in range(1, 25)
     },
     "synthetic_room": SyntheticSequenceSpec(**_ROOM, duration_s=10.0, seed=0),
     **{

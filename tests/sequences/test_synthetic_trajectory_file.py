@@ -96,6 +96,16 @@ def test_registered_specs_keep_their_cache_keys():
     assert registry.spec_key(registry.SYNTHETIC["synthetic_street_train2"]) == "fe4679e7eccc"
 
 
+def test_training_layouts_are_distinct_and_never_the_held_out_street():
+    # the held-out street measures generalisation only while no training drive shares its seed
+    street = registry.SYNTHETIC["synthetic_street"]
+    train = [s for name, s in registry.SYNTHETIC.items() if name.startswith("synthetic_street_train")]
+    seeds = [s.seed for s in train]
+    assert len(train) == 24
+    assert len(set(seeds)) == len(seeds)
+    assert street.seed not in seeds
+
+
 def test_bad_trajectory_inputs_name_the_file_or_parameter(tum_file, tmp_path):
     with pytest.raises(InputError, match=r"nowhere\.tum"):
         _spec(tmp_path / "nowhere.tum")
