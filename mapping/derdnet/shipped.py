@@ -38,10 +38,10 @@ on 2.6x the points); before the restart 2.44 m (F_denser 2.85 m), 12 epochs gave
 3.16 m); monocular F_orig 3.58 m against EMVS's 5.63 m (three layouts and 20 epochs: 3.91 m). Stereo
 weights trained for 12 epochs on F_orig pixels instead of F_denser ones (``--filter orig``) gave 2.61 m
 on F_orig and 3.53 m on F_denser. A further 6-epoch restart of the shipped stereo weights on six new
-layouts (``--seed 2 --sequences synthetic_street_train13 ... train18``) lowered the validation MAE on
-those layouts to 1.34 / 1.37 m but not the held-out street's: ``slam-eval depth --max-windows 20`` gives
-F_orig 2.280 m and F_denser 2.870 m against the shipped weights' 2.274 / 2.860 m (MC-EMVS: 3.560 m), so
-they do not ship.)
+layouts (``--seed 2 --sequences $(printf 'synthetic_street_train%d ' $(seq 13 18))``) lowered the
+validation MAE on those layouts to 1.34 / 1.37 m but not the held-out street's: ``slam-eval depth
+--max-windows 20`` gives F_orig 2.280 m and F_denser 2.870 m against the shipped weights' 2.274 /
+2.860 m (MC-EMVS: 3.560 m), so they do not ship.)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
