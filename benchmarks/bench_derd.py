@@ -6,7 +6,8 @@ All in one run, variants interleaved per repeat (the cores may be shared), media
   the same thread count (bfloat16: oneDNN, AMX where the CPU has it; 512x512 where the CPU has
   neither AVX512-BF16 nor AMX, whose emulated bf16 would take minutes at 2048);
 * Sub-DSIs per second of the fast forward (:class:`FastDerdNet`) for a single-pixel and a
-  multi-pixel network (``--planes`` x 7x7 random Sub-DSIs, ``--batch`` per call), in float32 and
+  multi-pixel network (``--planes`` x 7x7 random Sub-DSIs, ``--radius 4``: 9x9, ``--batch`` per call),
+  in float32 and
   with ``precision="bfloat16"``, of the same fast forward as torch ops (``compiled=False``: the GPU
   path, run on the CPU) and of the plain nn.Module forward on the first ``--module-batch`` of them
   (256: its fastest batch here);
@@ -33,7 +34,7 @@ Each timed call starts after a 20 ms pause, so that an OpenMP team still spinnin
 previous case (the matmul peaks) does not take a core from the next. The last line is one JSON
 object.
 
-Usage: python benchmarks/bench_derd.py [--threads 2] [--planes 100] [--batch 2048] [--repeats 5]
+Usage: python benchmarks/bench_derd.py [--threads 2] [--planes 100] [--radius 3] [--batch 2048] [--repeats 5]
 """
 
 from __future__ import annotations
@@ -91,12 +92,13 @@ def random_sub_dsis(rng: np.random.Generator, n: int, planes: int, side: int = 7
 
 
 def map_case(rng: np.random.Generator, planes: int, width: int, height: int) -> tuple[Dsi, np.ndarray]:
-    """A DSI of random ray densities and a mask of 500 distinct pixels at least 3 px inside."""
+    """A DSI of random ray densities and a mask of 500 distinct pixels at least 4 px inside (any radius
+    up to 4 keeps them all)."""
     votes = (rng.random((planes, height, width), dtype=np.float32) ** 4) * 10
     camera = PinholeCamera(500.0, 500.0, width / 2, height / 2, (width, height))
     mask = np.zeros((height, width), bool)
-    flat = rng.choice((height - 6) * (width - 6), MAP_PIXELS, replace=False)
-    mask[3 + flat // (width - 6), 3 + flat % (width - 6)] = True
+    flat = rng.choice((height - 8) * (width - 8), MAP_PIXELS, replace=False)
+    mask[4 + flat // (width - 8), 4 + flat % (width - 8)] = True
     return Dsi(votes, DsiGrid(camera, DepthPlanes(4.0, 50.0, planes), np.eye(4))), mask
 
 
@@ -109,27 +111,29 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
     ap.add_argument("--planes", type=int, default=100)
+    ap.add_argument("--radius", type=int, default=3, choices=(2, 3, 4), help="Sub-DSI half size (3: 7x7)")
     ap.add_argument("--batch", type=int, default=2048)
     ap.add_argument("--module-batch", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    single, multi = DerdNet(3, 1).eval(), DerdNet(3, 9).eval()
+    r = args.radius
+    single, multi = DerdNet(r, 1).eval(), DerdNet(r, 9).eval()
     fast_single, fast_multi = FastDerdNet(single), FastDerdNet(multi)
     ops_single, ops_multi = FastDerdNet(single, compiled=False), FastDerdNet(multi, compiled=False)
     bf16_single = FastDerdNet(single, precision="bfloat16")
     bf16_multi = FastDerdNet(multi, precision="bfloat16")
-    x = torch.from_numpy(random_sub_dsis(rng, args.batch, args.planes))
+    x = torch.from_numpy(random_sub_dsis(rng, args.batch, args.planes, 2 * r + 1))
     xm = x[: args.module_batch].clone()
 
     # the 500-pixel maps: DSEC-size (640x480) and MVSEC-size (346x260, the paper's timing) DSIs
     dsi, mask = map_case(rng, args.planes, 640, 480)
     votes = dsi.votes
     mvsec_dsi, mvsec_mask = map_case(rng, args.planes, 346, 260)
-    ensemble = [checkpoint(DerdNet(3, 1)), checkpoint(DerdNet(3, 1))]
+    ensemble = [checkpoint(DerdNet(r, 1)), checkpoint(DerdNet(r, 1))]
     rows, cols = np.nonzero(mask)
-    map_sub = extract_sub_dsis(votes, rows, cols, 3)
+    map_sub = extract_sub_dsis(votes, rows, cols, r)
     confidence = confidence_and_argmax(votes)[0]  # as the pixel selection computes it
     mvsec_confidence = confidence_and_argmax(mvsec_dsi.votes)[0]
 
@@ -193,8 +197,8 @@ def main() -> None:
     peak = 2 * PEAK_SIZE**3 / med["peak"] / 1e9
     peak16 = 2 * peak16_size**3 / med["peak_bf16"] / 1e9
     emulated = "" if bf16_native else f" (emulated, {peak16_size}^3: no AVX512-BF16 / AMX)"
-    flops1 = model_flops(args.planes, outputs=1)
-    flops9 = model_flops(args.planes, outputs=9)
+    flops1 = model_flops(args.planes, r, outputs=1)
+    flops9 = model_flops(args.planes, r, outputs=9)
     rate1, rate9 = args.batch / med["fast_single"], args.batch / med["fast_multi"]
     mod1, mod9 = args.module_batch / med["module_single"], args.module_batch / med["module_multi"]
     ops1, ops9 = args.batch / med["ops_single"], args.batch / med["ops_multi"]
@@ -237,6 +241,7 @@ def main() -> None:
     result = {
         "threads": args.threads,
         "planes": args.planes,
+        "radius": r,
         "batch": args.batch,
         "repeats": args.repeats,
         "subdsi_per_s": round(rate1),

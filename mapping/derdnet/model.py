@@ -91,3 +91,42 @@ class DerdNet(nn.Module):
         x = x.transpose(1, 2).flatten(2)  # (B, steps, C (S-2)^2): channel-major features per step
         _, h_last = self.gru(x)  # (1, B, hidden): the state after the last (farthest) step
         return self.dense_output(h_last[0])
+
+
+def widen_radius(net: DerdNet, radius: int) -> DerdNet:
+    """A copy of ``net`` for larger Sub-DSIs that computes what ``net`` computes on their centre.
+
+    The unpadded conv maps the central (2r + 1)^2 window of a larger Sub-DSI to the central
+    (2r - 1)^2 positions of its larger output, so copying the GRU's input weights to those positions
+    and zeroing the new border's keeps every gate input, hence the depth, unchanged: for a Sub-DSI
+    ``x`` of the new size, ``widen_radius(net, R)(x) == net(x[..., k:-k, k:-k])`` with
+    ``k = R - net.radius``. Training from there starts at the smaller network's accuracy and only
+    has to learn what the wider context adds (the paper's 9x9 study trains from scratch).
+    Per-Sub-DSI normalisation differs (a wider window can hold a larger maximum), so on normalised
+    inputs the equality holds where the window's maximum lies in the centre.
+
+    Args:
+        net: a trained network.
+        radius: the new Sub-DSI half size, >= ``net.radius``.
+
+    Returns:
+        a new DerdNet (eval mode, on ``net``'s device); ``net`` is not changed.
+
+    Raises:
+        ConfigError: ``radius`` smaller than ``net.radius``.
+    """
+    if not isinstance(radius, int) or radius < net.radius:
+        raise ConfigError(
+            f"can only widen a radius-{net.radius} DERD-Net to radius >= {net.radius}, got {radius!r}"
+        )
+    wide = DerdNet(radius, net.outputs, channels=net.channels, hidden=net.hidden)
+    wide.to(next(net.parameters()).device)
+    state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    k = radius - net.radius
+    inner, wide_inner = net.side - 2, wide.side - 2
+    w_ih = state["gru.weight_ih_l0"].view(-1, net.channels, inner, inner)  # (3 hidden, C, h, w)
+    grown = w_ih.new_zeros(w_ih.shape[0], net.channels, wide_inner, wide_inner)
+    grown[:, :, k : k + inner, k : k + inner] = w_ih
+    state["gru.weight_ih_l0"] = grown.flatten(1)
+    wide.load_state_dict(state, strict=True)
+    return wide.eval()

@@ -7,8 +7,12 @@ streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 
     slam-train --config configs/training/synthetic_street.yaml --epochs 24 --lr-schedule cosine \
         --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo24
     slam-train --config configs/training/synthetic_street.yaml --epochs 6 --lr 3e-4 --lr-schedule cosine \
-        --seed 1 --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo \
+        --seed 1 --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo7x7 \
         --init-weights runs/derdnet/stereo24/even_model.pth runs/derdnet/stereo24/odd_model.pth
+    slam-train --config configs/training/synthetic_street.yaml --epochs 6 --lr 3e-4 --lr-schedule cosine \
+        --seed 3 --radius 4 --widen-init --sequences $TWELVE --max-samples-per-dsi 1000 \
+        --out runs/derdnet/stereo \
+        --init-weights runs/derdnet/stereo7x7/even_model.pth runs/derdnet/stereo7x7/odd_model.pth
     slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
         --multipixel --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/multipixel12
     slam-train --config configs/training/synthetic_street.yaml --epochs 6 --lr 3e-4 --lr-schedule cosine \
@@ -24,24 +28,32 @@ then restart for 6 epochs at a lower rate (a warm restart) on another 1000 pixel
 (``--seed 1``; the 24 stereo epochs had fitted their own pixels to 1.13 / 1.09 m against 1.49 / 1.43 m
 on validation); the validation DSIs are the same, so the restarts see none of them. The shipped restarts
 started from the then-shipped 24- and 12-epoch files, which the sidecars' ``init_weights`` name with
-their SHA-256. Each drive is simulated on first use (~2.5 min, then cached); on 2 Sapphire Rapids cores
-a 12-epoch training takes ~30 min, the 24-epoch one ~65 min (an AVX2-only EPYC takes ~2-3x as long: the
-6-epoch restarts took 1 h 22 min for stereo and 1 h 7 min for multi-pixel).
-Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.42 m (even) and 1.42 m
-(odd) (before the restart 1.49 / 1.43 m, 12 epochs: 1.66 / 1.57 m), multi-pixel 1.57 / 1.59 m (before
-the restart 1.66 / 1.62 m), monocular 2.01 / 2.01 m. On the held-out synthetic_street, in the default
-``slam-run``, the stereo weights give an F_orig MAE of 2.41 m against MC-EMVS's 4.00 m (F_denser 2.81 m
-on 2.6x the points); before the restart 2.44 m (F_denser 2.85 m), 12 epochs gave 2.57 m (F_denser
-3.01 m), six layouts 2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against
+their SHA-256. The stereo weights then grow from 7x7 to 9x9 Sub-DSIs (the paper's sensitivity study
+found 5 % lower MAE with 9x9 after one epoch): :func:`mapping.derdnet.model.widen_radius` embeds the 7x7
+restart's weights so that they first compute their 7x7 answer on each Sub-DSI's centre, and 6 epochs on
+another 1000 pixels of each DSI (``--seed 3``) learn what the border adds (456k 9x9 samples, 14.8 GB
+in memory; 1 h 28 min and 17.2 GB peak memory on the AVX2-only EPYC). Each drive is simulated on first
+use (~2.5 min, then cached); on 2 Sapphire Rapids cores a 12-epoch training takes ~30 min, the 24-epoch
+one ~65 min (an AVX2-only EPYC takes ~2-3x as long: the 7x7 6-epoch restarts took 1 h 22 min for
+stereo and 1 h 7 min for multi-pixel).
+Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.31 m (even) and 1.33 m (odd)
+(7x7 before the widening 1.42 / 1.42 m, before its restart 1.49 / 1.43 m, 12 epochs: 1.66 / 1.57 m),
+multi-pixel 1.57 / 1.59 m (before the restart 1.66 / 1.62 m), monocular 2.01 / 2.01 m. On the held-out
+synthetic_street, in the default ``slam-run``, the 7x7 stereo weights gave an F_orig MAE of 2.41 m against
+MC-EMVS's 4.00 m (F_denser 2.81 m on 2.6x the points; the 9x9 weights' default run is not measured yet,
+their 20-window figures are below); before the restart 2.44 m (F_denser 2.85 m), 12 epochs gave 2.57 m
+(F_denser 3.01 m), six layouts 2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against
 4.02 m. ``slam-eval depth`` over all 98 windows: multi-pixel F_orig 2.76 m against MC-EMVS's 3.99 m, on
 3.7x its points (before the restart 2.82 m, three layouts: 3.23 m), F_denser 3.09 m (before the restart
 3.16 m); monocular F_orig 3.58 m against EMVS's 5.63 m (three layouts and 20 epochs: 3.91 m). Stereo
 weights trained for 12 epochs on F_orig pixels instead of F_denser ones (``--filter orig``) gave 2.61 m
-on F_orig and 3.53 m on F_denser. A further 6-epoch restart of the shipped stereo weights on six new
+on F_orig and 3.53 m on F_denser. A further 6-epoch restart of the 7x7 stereo weights on six new
 layouts (``--seed 2 --sequences $(printf 'synthetic_street_train%d ' $(seq 13 18))``) lowered the
 validation MAE on those layouts to 1.34 / 1.37 m but not the held-out street's: ``slam-eval depth
---max-windows 20`` gives F_orig 2.280 m and F_denser 2.870 m against the shipped weights' 2.274 /
-2.860 m (MC-EMVS: 3.560 m), so they do not ship.)
+--max-windows 20`` gives F_orig 2.280 m and F_denser 2.870 m against the 7x7 weights' 2.274 /
+2.860 m (MC-EMVS: 3.560 m), so they do not ship. On those 20 windows the 9x9 weights give 2.220 m
+(F_orig) and 2.775 m (F_denser), lower in every ground-truth class; their Sub-DSIs leave out the pixels
+3 px from the border, 0.5 % of the points (63 611 F_orig pixels with GT against 63 962).)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.

@@ -8,7 +8,9 @@
 random weights: fine-tuning on new data, or a warm restart of a finished learning-rate schedule. One
 checkpoint starts every member; two start the even and the odd member. The checkpoint must be made for
 the samples' Sub-DSIs (radius, outputs, D, depth range and spacing, from its sidecar); the optimizer
-starts afresh.
+starts afresh. With ``--widen-init`` a checkpoint for smaller Sub-DSIs starts a larger radius (e.g.
+7x7 weights for ``--radius 4``): :func:`mapping.derdnet.model.widen_radius` embeds it so that it first
+sees only the centre of each Sub-DSI, and training learns what the border adds.
 
 Writes into ``--out`` (which must not exist yet, or be empty):
 
@@ -41,6 +43,7 @@ from core.errors import ConfigError, InputError
 from mapping.depth_planes import DepthPlanes
 from mapping.derdnet.checkpoints import DerdNetCheckpoint, load_checkpoint, save_checkpoint
 from mapping.derdnet.inference import resolve_device, thread_limit
+from mapping.derdnet.model import widen_radius
 from mapping.derdnet.training import TrainingSamples, train_member, training_metadata
 from slam.cli.common import fresh_output_dir, require_new_output_dir, run_cli
 from slam.training_config import TrainingProtocol, load_training_config
@@ -85,6 +88,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         type=Path,
         metavar="PTH",
         help="start from these checkpoints: one for every member, or the even and the odd member's",
+    )
+    parser.add_argument(
+        "--widen-init",
+        action="store_true",
+        help="let --init-weights made for a smaller radius start this one (the new border starts at zero)",
     )
     parser.add_argument("--threads", type=int, help="torch / numba threads (default: leave as they are)")
     parser.add_argument("--device", help="cpu, cuda, cuda:N or auto (default cpu)")
@@ -137,10 +145,11 @@ def resolve_protocol(
 
 
 def load_initial_weights(
-    paths: list[Path] | None, members: list[str], data: TrainingDataConfig
+    paths: list[Path] | None, members: list[str], data: TrainingDataConfig, *, widen: bool = False
 ) -> dict[str, DerdNetCheckpoint]:
     """The checkpoint each member starts from (``--init-weights``), checked against the data settings
-    that are known before the samples are made: radius, outputs and D."""
+    that are known before the samples are made: radius, outputs and D. ``widen``: a checkpoint with
+    a smaller radius is widened to the data's (:func:`widen_radius`)."""
     if not paths:
         return {}
     if len(paths) not in (1, len(members)):
@@ -152,6 +161,17 @@ def load_initial_weights(
     outputs = 9 if data.multipixel else 1
     for path, checkpoint in loaded.items():
         md = checkpoint.metadata
+        if md.radius < data.radius and md.outputs == outputs:
+            if not widen:
+                raise ConfigError(
+                    f"--init-weights {path}: made for radius {md.radius}, the training data has radius "
+                    f"{data.radius}; add --widen-init to start the larger Sub-DSIs from these weights, or "
+                    f"pass --radius {md.radius}"
+                )
+            net = widen_radius(checkpoint.net, data.radius)
+            trained_on = f"{md.trained_on} [radius {md.radius}, widened to {data.radius}]"
+            md = dataclasses.replace(md, radius=data.radius, trained_on=trained_on)
+            loaded[path] = checkpoint = DerdNetCheckpoint(net, md, checkpoint.source)
         if (md.radius, md.outputs) != (data.radius, outputs):
             raise ConfigError(
                 f"--init-weights {path}: made for radius {md.radius} with {md.outputs} output(s), the "
@@ -183,7 +203,9 @@ def _main(argv: list[str] | None) -> int:
     protocol, train_sel, test_sel = resolve_protocol(args)
     resolve_device(protocol.training.device)  # a missing CUDA fails now, not after the samples
     members = ["even", "odd"] if protocol.member == "both" else [protocol.member]
-    initial = load_initial_weights(args.init_weights, members, protocol.data)
+    if args.widen_init and not args.init_weights:
+        raise ConfigError("--widen-init widens --init-weights: give the checkpoints to start from")
+    initial = load_initial_weights(args.init_weights, members, protocol.data, widen=args.widen_init)
     initial_sources = {member: _describe_source(c) for member, c in initial.items()}  # as read now
     progress = not args.no_progress
     t0 = time.perf_counter()

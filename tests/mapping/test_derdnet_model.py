@@ -9,6 +9,7 @@ import torch
 
 from core.errors import ConfigError, InputError
 from mapping.derdnet import DerdNet
+from mapping.derdnet.model import widen_radius
 
 torch.set_num_threads(1)
 
@@ -160,3 +161,34 @@ def test_wrong_input_shape_and_bad_config_raise():
         DerdNet(0)
     with pytest.raises(ConfigError, match="outputs"):
         DerdNet(3, 4)
+
+
+@pytest.mark.parametrize("radius, wider, outputs", [(3, 4, 1), (2, 4, 9), (3, 3, 1)])
+def test_a_widened_network_computes_the_original_on_the_centre(radius, wider, outputs):
+    torch.manual_seed(radius + wider)
+    net = DerdNet(radius, outputs).eval()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    wide = widen_radius(net, wider)
+    assert (wide.radius, wide.outputs) == (wider, outputs)
+    x = torch.rand(6, 23, 2 * wider + 1, 2 * wider + 1)
+    k = wider - radius
+    with torch.inference_mode():
+        expected = numpy_forward({n: v.numpy() for n, v in before.items()}, x[..., k : x.shape[2] - k,
+                                 k : x.shape[3] - k].numpy())  # fmt: skip
+        np.testing.assert_allclose(wide(x).numpy(), expected, atol=1e-5)
+        border = x.clone()
+        border[..., k : x.shape[2] - k, k : x.shape[3] - k] = 0.0
+        changed = wide(x + 5.0 * (border > 0)).numpy()  # louder rays on the border only
+    np.testing.assert_allclose(changed, expected, atol=1e-5)  # the new inputs start at zero weight
+    assert all(torch.equal(net.state_dict()[n], v) for n, v in before.items())  # net itself unchanged
+    # the GRU's new input columns are trainable zeros, not absent: gradients reach them
+    wide.train()
+    wide(x).sum().backward()
+    grad = wide.gru.weight_ih_l0.grad.view(300, 4, 2 * wider - 1, 2 * wider - 1)
+    if k:
+        assert grad[:, :, 0].abs().max() > 0
+
+
+def test_widening_to_a_smaller_radius_is_refused():
+    with pytest.raises(ConfigError, match="radius-3 DERD-Net to radius >= 3, got 2"):
+        widen_radius(DerdNet(3), 2)

@@ -214,9 +214,10 @@ def test_bfloat16_depth_stays_within_centimetres_of_float32_on_a_real_dsi(street
     assert 0 < np.max(diff) <= 2.5
     assert np.quantile(diff, 0.99) <= 0.4
     assert np.median(diff) <= 0.025
-    rows, cols = selected_pixels(mask, 3)
+    radius = models[0].metadata.radius  # the shipped stereo weights use 9x9 Sub-DSIs, the others 7x7
+    rows, cols = selected_pixels(mask, radius)
     normalised = [
-        predict_normalised(extract_sub_dsis(dsi.votes, rows, cols, 3), models, precision=p)
+        predict_normalised(extract_sub_dsis(dsi.votes, rows, cols, radius), models, precision=p)
         for p in PRECISIONS
     ]
     assert np.max(np.abs(normalised[1] - normalised[0])) <= 2.5 / 46  # the same bound, normalised
@@ -227,8 +228,9 @@ def test_compiled_float32_depth_matches_the_torch_ops_on_a_real_dsi(street_windo
     # measured on 3 windows of the 640x480 street: median 0, p99 7.6 um, max 61 um
     dsi = street_window.per_camera["left"] if kind == "monocular" else street_window.fused
     nets = [load_checkpoint(p).net for p in shipped_checkpoint_paths(kind)]
-    rows, cols = selected_pixels(selection_mask(dsi.votes, pixel_filter("denser", "dsec")), 3)
-    x = extract_sub_dsis(dsi.votes, rows, cols, 3)
+    radius = nets[0].radius
+    rows, cols = selected_pixels(selection_mask(dsi.votes, pixel_filter("denser", "dsec")), radius)
+    x = extract_sub_dsis(dsi.votes, rows, cols, radius)
     assert len(x) > 500
     compiled, ops = (run(FastDerdNet(nets, compiled=c), x) for c in (True, False))
     assert np.max(np.abs(np.clip(compiled, 0, 1) - np.clip(ops, 0, 1))) * 46 <= 1e-3  # metres

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from mapping.derdnet import DerdNet, DerdNetMetadata, load_checkpoint, save_checkpoint
+from mapping.derdnet.model import widen_radius
 from slam.cli.train import main
 
 torch.set_num_threads(1)
@@ -114,6 +115,31 @@ def test_slam_train_starts_from_initial_weights(small_street_root, tmp_path):
         - load_checkpoint(odd).net.state_dict()["gru.weight_hh_l0"]
     )
     assert differs.abs().max() > 1e-4  # the members differ, so the swap above is visible
+
+
+def test_slam_train_widens_initial_weights_to_a_larger_radius(small_street_root, tmp_path, capsys):
+    first = tmp_path / "first"
+    assert main(_quick(small_street_root, first, "--member", "even")) == 0
+    start = first / "even_model.pth"
+    out = tmp_path / "wide"
+    _refused(_quick(small_street_root, out, "--radius", "4", "--init-weights", str(start)), out, capsys,
+             "even_model.pth", "radius 3", "radius 4", "--widen-init", "--radius 3")  # fmt: skip
+    _refused(_quick(small_street_root, out, "--radius", "4", "--widen-init"), out, capsys,
+             "--widen-init", "--init-weights")  # fmt: skip
+    # widening never narrows
+    _refused(_quick(small_street_root, out, "--radius", "2", "--widen-init", "--init-weights", str(start)),
+             out, capsys, "radius 3 with 1 output(s)", "radius 2 with 1")  # fmt: skip
+    still = ["--lr", "1e-9", "--weight-decay", "0", "--member", "even"]
+    assert main(_quick(small_street_root, out, "--radius", "4", "--widen-init", "--init-weights", str(start),
+                       *still)) == 0  # fmt: skip
+    ckpt = load_checkpoint(out / "even_model.pth")
+    assert (ckpt.net.radius, ckpt.metadata.radius) == (4, 4)
+    expected = widen_radius(load_checkpoint(start).net, 4).state_dict()
+    for key, value in expected.items():
+        assert torch.allclose(ckpt.net.state_dict()[key], value, atol=1e-6), key
+    recorded = ckpt.metadata.extra["training"]["init_weights"]
+    assert recorded["sha256"] == hashlib.sha256(start.read_bytes()).hexdigest()
+    assert "[radius 3, widened to 4]" in recorded["trained_on"]
 
 
 def _refused(args, out, capsys, *words):
