@@ -6,11 +6,10 @@ All in one run, variants interleaved per repeat (the cores may be shared), media
   the same thread count (bfloat16: oneDNN, AMX where the CPU has it; 512x512 where the CPU has
   neither AVX512-BF16 nor AMX, whose emulated bf16 would take minutes at 2048);
 * Sub-DSIs per second of the fast forward (:class:`FastDerdNet`) for a single-pixel and a
-  multi-pixel network (``--planes`` x 7x7 random Sub-DSIs, ``--radius 4``: 9x9, ``--batch`` per call),
-  in float32 and
-  with ``precision="bfloat16"``, of the same fast forward as torch ops (``compiled=False``: the GPU
-  path, run on the CPU) and of the plain nn.Module forward on the first ``--module-batch`` of them
-  (256: its fastest batch here);
+  multi-pixel network (``--planes`` x 7x7 random Sub-DSIs, 9x9 with ``--radius 4``, ``--batch`` per
+  call), in float32 and with ``precision="bfloat16"``, of the same fast forward as torch ops
+  (``compiled=False``: the GPU path, run on the CPU) and of the plain nn.Module forward on the first
+  ``--module-batch`` of them (256: its fastest batch here);
 * achieved GFLOP/s = counted model FLOPs per Sub-DSI x Sub-DSIs/s, and its fraction of the peak
   (bfloat16 rates against both peaks). The count is the model's multiply-adds x 2 (27 conv taps
   per conv output, GRU input and hidden projections of every step, dense layers); biases and the

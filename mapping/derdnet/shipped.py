@@ -28,14 +28,16 @@ then restart for 6 epochs at a lower rate (a warm restart) on another 1000 pixel
 (``--seed 1``; the 24 stereo epochs had fitted their own pixels to 1.13 / 1.09 m against 1.49 / 1.43 m
 on validation); the validation DSIs are the same, so the restarts see none of them. The shipped restarts
 started from the then-shipped 24- and 12-epoch files, which the sidecars' ``init_weights`` name with
-their SHA-256. The stereo weights then grow from 7x7 to 9x9 Sub-DSIs (the paper's sensitivity study
-found 5 % lower MAE with 9x9 after one epoch): :func:`mapping.derdnet.model.widen_radius` embeds the 7x7
+their SHA-256. The stereo weights then grow from 7x7 to 9x9 Sub-DSIs (the paper's sensitivity study found
+5 % lower MAE with 9x9 after one epoch): :func:`mapping.derdnet.model.widen_radius` embeds the 7x7
 restart's weights so that they first compute their 7x7 answer on each Sub-DSI's centre, and 6 epochs on
-another 1000 pixels of each DSI (``--seed 3``) learn what the border adds (456k 9x9 samples, 14.8 GB
-in memory; 1 h 28 min and 17.2 GB peak memory on the AVX2-only EPYC). Each drive is simulated on first
-use (~2.5 min, then cached); on 2 Sapphire Rapids cores a 12-epoch training takes ~30 min, the 24-epoch
-one ~65 min (an AVX2-only EPYC takes ~2-3x as long: the 7x7 6-epoch restarts took 1 h 22 min for
-stereo and 1 h 7 min for multi-pixel).
+another 1000 pixels of each DSI (``--seed 3``) learn what the border adds (456k 9x9 samples, 14.8 GB in
+memory; 1 h 28 min and 17.2 GB peak memory on the AVX2-only EPYC). A 9x9 Sub-DSI costs 1.5x the FLOPs of a
+7x7 one; the fast forward runs it at a higher share of the matmul peak (``benchmarks/bench_derd.py
+--radius 4``, back to back with ``--radius 3`` on that EPYC: 3.6k against 3.9k Sub-DSIs/s, 87 % against
+64 % of the peak). Each drive is simulated on first use (~2.5 min, then cached); on 2 Sapphire Rapids cores a
+12-epoch training takes ~30 min, the 24-epoch one ~65 min (an AVX2-only EPYC takes ~2-3x as long: the 7x7
+6-epoch restarts took 1 h 22 min for stereo and 1 h 7 min for multi-pixel).
 Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.31 m (even) and 1.33 m (odd)
 (7x7 before the widening 1.42 / 1.42 m, before its restart 1.49 / 1.43 m, 12 epochs: 1.66 / 1.57 m),
 multi-pixel 1.57 / 1.59 m (before the restart 1.66 / 1.62 m), monocular 2.01 / 2.01 m. On the held-out
