@@ -53,9 +53,11 @@ on F_orig and 3.53 m on F_denser. A further 6-epoch restart of the 7x7 stereo we
 layouts (``--seed 2 --sequences $(printf 'synthetic_street_train%d ' $(seq 13 18))``) lowered the
 validation MAE on those layouts to 1.34 / 1.37 m but not the held-out street's: ``slam-eval depth
 --max-windows 20`` gives F_orig 2.280 m and F_denser 2.870 m against the 7x7 weights' 2.274 /
-2.860 m (MC-EMVS: 3.560 m), so they do not ship. On those 20 windows the 9x9 weights give 2.220 m
-(F_orig) and 2.775 m (F_denser), lower in every ground-truth class; their Sub-DSIs leave out the pixels
-3 px from the border, 0.5 % of the points (63 611 F_orig pixels with GT against 63 962).)
+2.860 m (MC-EMVS: 3.560 m), so they do not ship. On those 20 windows the 9x9 weights give 2.220 m (F_orig)
+and 2.775 m (F_denser), lower in every ground-truth class; their Sub-DSIs leave out the pixels 3 px from
+the border, 0.5 % of the points (63 611 F_orig pixels with GT against 63 962). On the 18 windows of
+5.2-7.2 s (``--time-range 5.2 7.2``) they give 1.699 / 2.185 m against the 7x7 weights' 1.729 / 2.246 m
+(MC-EMVS: 2.410 / 3.967 m).)
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
