@@ -121,7 +121,7 @@ def widen_radius(net: DerdNet, radius: int) -> DerdNet:
         )
     wide = DerdNet(radius, net.outputs, channels=net.channels, hidden=net.hidden)
     wide.to(next(net.parameters()).device)
-    state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    state = net.state_dict()  # a new dict: replacing an entry leaves net alone; loading copies
     k = radius - net.radius
     inner, wide_inner = net.side - 2, wide.side - 2
     w_ih = state["gru.weight_ih_l0"].view(-1, net.channels, inner, inner)  # (3 hidden, C, h, w)
