@@ -19,7 +19,8 @@ already clipped to the checkpoint's [zmin, zmax] by the network output mapping; 
 ``n_points`` is the number of pixels that received a depth, with or without GT (the paper's #Points).
 Each pooled error is also split by the GT pixel's class (:mod:`evaluation.gt_classes`: smooth, at a
 depth discontinuity, beside an occluder, beyond the DSI's depth range), which says where a method's
-mean error comes from.
+mean error comes from. Each DERD-Net row is also paired with the argmax of its filter on the pixels
+both estimated (:mod:`evaluation.paired_errors`): the like-for-like error ratio.
 
 Deviation from the reference, on purpose: a multi-pixel depth map averages overlapping 3x3
 predictions and each pixel of the map is evaluated ONCE; the reference counts every one of the 9
@@ -46,6 +47,7 @@ from core.errors import ConfigError, InputError
 from evaluation import DSEC_BAD_PIX, MVSEC_BAD_PIX, DepthMetrics, StereoConstants, compute_depth_metrics
 from evaluation.depth_metrics import metric_cells
 from evaluation.gt_classes import NO_GT, class_errors, class_table, gt_pixel_classes
+from evaluation.paired_errors import PairedError, paired_error, pool_paired_errors
 from geometry.camera import PinholeCamera
 from mapping import (
     ArgmaxDepthConfig,
@@ -269,6 +271,8 @@ class DepthComparison:
         metrics: (setup, method, filter) -> metrics pooled over the windows, in METHODS order.
         by_gt_class: (setup, method, filter) -> GT class -> the error split of
             :func:`evaluation.gt_classes.class_errors` (n_points, mae_m, contribution_m, floor_m).
+        paired: (setup, DERD-Net method, filter) -> its error and the argmax's of the same filter on
+            the pixels both estimated (:class:`evaluation.paired_errors.PairedError`).
         weights: the checkpoint sources per weight group.
         maps: per-window maps of the windows asked for (figures).
         timings_s: wall-clock seconds per stage.
@@ -284,6 +288,7 @@ class DepthComparison:
     metrics: dict[tuple[str, str, str], DepthMetrics]
     weights: dict[str, list[str]]
     by_gt_class: dict[tuple[str, str, str], dict[str, dict[str, float | int]]] = field(default_factory=dict)
+    paired: dict[tuple[str, str, str], PairedError] = field(default_factory=dict)
     maps: tuple[WindowMaps, ...] = ()
     timings_s: dict[str, float] = field(default_factory=dict)
 
@@ -321,6 +326,7 @@ class DepthComparison:
                     "modality": modality_label(cameras, filter_name),
                     "metrics": values,
                     "by_gt_class": _json_classes(self.by_gt_class.get((cameras, method, filter_name), {})),
+                    **_json_paired(self.paired.get((cameras, method, filter_name))),
                 }
             )
         filters = {f: pixel_filter(f, self.dataset) for f in FILTERS}
@@ -349,6 +355,11 @@ class DepthComparison:
             "timings_s": self.timings_s,
             "results": results,
         }
+
+
+def _json_paired(paired: PairedError | None) -> dict[str, dict[str, float | int | None]]:
+    """A DERD-Net record's ``same_pixels_as_argmax`` entry (none for the argmax rows)."""
+    return {} if paired is None else {"same_pixels_as_argmax": paired.to_dict()}
 
 
 def _json_classes(split: dict[str, dict[str, float | int]]) -> dict[str, dict[str, float | int | None]]:
@@ -583,6 +594,8 @@ class WindowEvaluator:
         self._device_nets: dict[int, torch.nn.Module] = {}
         # reference time -> (setup, method, filter) -> (estimates, GT and GT class at them): the pool
         self._pooled: dict[int, dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        # reference time -> (setup, DERD-Net method, filter) -> paired with that filter's argmax
+        self._paired: dict[int, dict[tuple[str, str, str], PairedError]] = {}
         self.timings_s = {"dsi": 0.0, "argmax": 0.0, "derdnet": 0.0}
 
     def ground_truth(self, t_ref_us: int) -> tuple[int, np.ndarray] | None:
@@ -625,6 +638,7 @@ class WindowEvaluator:
             int(window.t_ref_us), grid.T_world_rv, grid.camera, gt_m, gt_class, depth_range, {}, {}, {}
         )
         pooled = self._pooled.setdefault(int(window.t_ref_us), {})
+        paired = self._paired.setdefault(int(window.t_ref_us), {})
         for cameras in self.setups:
             dsi = dsis[cameras]
             groups = {k: self.weights.members(cameras, k) for k in ("single", "multi")}
@@ -655,6 +669,8 @@ class WindowEvaluator:
                         has = np.isfinite(depth)
                         pooled[(cameras, method, f)] = (depth[has], gt_m[has], gt_class[has])
                         maps.depth_m[(cameras, method, f)] = depth
+                        if method in _DERD_METHODS:
+                            paired[(cameras, method, f)] = paired_error(depth, by_filter[f]["argmax"], gt_m)
         return maps
 
     def result(
@@ -671,9 +687,12 @@ class WindowEvaluator:
         if not windows_us:
             raise InputError(f"{self.sequence.name}: no window with ground truth to evaluate")
         order = [(c, m, f) for c in self.setups for m in METHODS for f in FILTERS]
-        metrics, by_class = {}, {}
+        metrics, by_class, paired = {}, {}, {}
         depth_range = (self.planes.zmin_m, self.planes.zmax_m)
         for key in order:
+            pairs = [self._paired[int(t)][key] for t in windows_us if key in self._paired[int(t)]]
+            if pairs:
+                paired[key] = pool_paired_errors(pairs)
             parts = [self._pooled[int(t)][key] for t in windows_us if key in self._pooled[int(t)]]
             if parts:
                 estimates, truths, classes = (np.concatenate([p[i] for p in parts]) for i in range(3))
@@ -693,6 +712,7 @@ class WindowEvaluator:
             metrics=metrics,
             weights=self.weights.sources(),
             by_gt_class=by_class,
+            paired=paired,
             maps=tuple(maps),
             timings_s=dict(self.timings_s),
         )
@@ -841,4 +861,31 @@ def gt_class_table(result: DepthComparison, cameras: str) -> str:
         return ""
     unit = result.length_unit
     lines = class_table(["Algorithm", "Modality"], rows, unit, 100.0 if unit == "cm" else 1.0)
+    return "\n".join(lines) + "\n"
+
+
+def paired_table(result: DepthComparison, cameras: str) -> str:
+    """One setup's DERD-Net rows against the argmax of their filter on the pixels both estimated
+    (lengths in the dataset's paper unit); empty when the result has no DERD-Net rows."""
+    rows = [
+        (m, f, result.paired[(cameras, m, f)])
+        for m, f, _ in result.rows(cameras)
+        if (cameras, m, f) in result.paired and result.paired[(cameras, m, f)].n_points
+    ]
+    if not rows:
+        return ""
+    unit = result.length_unit
+    scale = 100.0 if unit == "cm" else 1.0
+    argmax = method_label("argmax", cameras)
+    lines = [
+        f"| Algorithm | Modality | #Points | Mean Err [{unit}] | {argmax} Mean Err [{unit}] | Ratio |",
+        "|:---|:---|---:|---:|---:|---:|",
+    ]
+    for method, f, p in rows:
+        lines.append(
+            f"| {method_label(method, cameras)} | {modality_label(cameras, f)} | {p.n_points} | "
+            f"{p.mae_m * scale:.3f} | {p.reference_mae_m * scale:.3f} | "
+            + ("–" if math.isnan(p.ratio) else f"{p.ratio:.3f}")
+            + " |"
+        )
     return "\n".join(lines) + "\n"

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 from core.errors import InputError
 from evaluation.depth_metrics import DepthMetrics
+from evaluation.paired_errors import PairedError
 from geometry.trajectory import Trajectory, format_time_range_s
 from mapping import DepthPlanes, SemiDenseDepth
 from sequences.sequence import Sequence
@@ -45,13 +46,15 @@ REPORT_FIELDS = ("mae_m", "median_ae_m", "bad_pix_pct", "n_points")
 
 @dataclass(frozen=True, eq=False)
 class PoseSourceDepth:
-    """Depth metrics of every pose source: ``metrics[source][method][filter]``, and their errors split
+    """Depth metrics of every pose source: ``metrics[source][method][filter]``, their errors split
     by GT pixel class, ``by_gt_class[source][method][filter][class]`` (see
-    :func:`evaluation.gt_classes.class_errors`; empty for runs whose files predate it)."""
+    :func:`evaluation.gt_classes.class_errors`; empty for runs whose files predate it), and DERD-Net
+    against MC-EMVS on the pixels both estimated, ``paired[source][filter]``."""
 
     comparisons: dict[str, DepthComparison]
     metrics: dict[str, dict[str, dict[str, DepthMetrics]]]
     by_gt_class: dict[str, dict[str, dict[str, dict]]] = field(default_factory=dict)
+    paired: dict[str, dict[str, PairedError]] = field(default_factory=dict)
 
     def relative_change(self, source: str, reference: str = "gt") -> dict[str, dict[str, dict[str, float]]]:
         """(value(source) - value(reference)) / value(reference) of each report field."""
@@ -178,7 +181,7 @@ def depth_by_pose_source(
     end = min(t.end_us for t in poses.values())
     if time_range_us is not None:
         start, end = max(start, time_range_us[0]), min(end, time_range_us[1])
-    comparisons, metrics, by_class = {}, {}, {}
+    comparisons, metrics, by_class, paired = {}, {}, {}, {}
     for source, trajectory in poses.items():
         seq = dataclasses.replace(sequence, trajectory=trajectory, pose_source=source)
         result = run_depth_comparison(
@@ -206,6 +209,8 @@ def depth_by_pose_source(
                         for f in found
                         if (cameras, method, f) in result.by_gt_class
                     }
+                    if name == "derdnet":
+                        paired[source] = {f: result.paired[(cameras, method, f)] for f in found}
                     break
         metrics[source] = by_method
-    return PoseSourceDepth(comparisons, metrics, by_class)
+    return PoseSourceDepth(comparisons, metrics, by_class, paired)

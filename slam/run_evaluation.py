@@ -16,6 +16,7 @@ import numpy as np
 from core.errors import InputError
 from evaluation.depth_metrics import DepthMetrics, StereoConstants, compute_depth_metrics
 from evaluation.gt_classes import NO_GT, class_errors
+from evaluation.paired_errors import PairedError, paired_error, pool_paired_errors
 from evaluation.trajectory_metrics import TrajectoryErrors, trajectory_errors
 from geometry.trajectory import Trajectory
 from sequences.tum import read_tum
@@ -33,10 +34,12 @@ def window_depth(folder: Path) -> PoseSourceDepth:
         raise InputError(f"{folder} holds no window files; only reprojection runs write them")
     metrics: dict[str, dict[str, dict[str, DepthMetrics]]] = {}
     by_class: dict[str, dict[str, dict[str, dict]]] = {}
+    paired: dict[str, dict[str, PairedError]] = {}
     for source_dir in sources:
         files = sorted(source_dir.glob("*.npz"), key=lambda p: int(p.stem))
         # (method, filter) -> per window (estimates, GT, GT class or None in files that predate classes)
         pooled: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]] = {}
+        pairs: dict[str, list[PairedError]] = {}  # filter -> per window DERD-Net against MC-EMVS
         constants, depth_range = None, None
         for path in files:
             with np.load(path) as w:
@@ -57,6 +60,10 @@ def window_depth(folder: Path) -> PoseSourceDepth:
                         has = np.isfinite(d)
                         part = (d[has], gt[has], None if classes is None else classes[has])
                         pooled.setdefault((method, f), []).append(part)
+                for f in FILTERS:
+                    if f"depth_derdnet_{f}" in w and f"depth_mcemvs_{f}" in w:
+                        pair = paired_error(w[f"depth_derdnet_{f}"], w[f"depth_mcemvs_{f}"], gt)
+                        pairs.setdefault(f, []).append(pair)
         if constants is None:
             raise InputError(f"{source_dir} holds no window files")
         by_method: dict[str, dict[str, DepthMetrics]] = {}
@@ -72,7 +79,9 @@ def window_depth(folder: Path) -> PoseSourceDepth:
                     est_all[with_gt], gt_all[with_gt], classes_all[with_gt], depth_range
                 )
         metrics[source_dir.name] = by_method
-    return PoseSourceDepth({}, metrics, by_class)
+        if pairs:
+            paired[source_dir.name] = {f: pool_paired_errors(parts) for f, parts in pairs.items()}
+    return PoseSourceDepth({}, metrics, by_class, paired)
 
 
 def _estimate(run_dir: Path) -> Trajectory:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from evaluation.depth_metrics import DepthMetrics
 from evaluation.gt_classes import CLASS_LEGEND, class_table
+from evaluation.paired_errors import PAIRED_LEGEND
 from evaluation.trajectory_metrics import POORLY_CONDITIONED, TrajectoryErrors
 from slam.reprojection import REPORT_FIELDS, PoseSourceDepth
 
@@ -41,6 +42,8 @@ def build_report(
         depth_by_gt_class: {<pose source>: {<method>: {<filter>: {<class>: {n_points, mae_m,
                    contribution_m, floor_m}}}}}, classes smooth / discontinuity / beyond_range
                    (evaluation.gt_classes; absent in re-evaluations of runs older than it)
+        depth_same_pixels: {<pose source>: {<filter>: {n_points, mae_m, reference_mae_m, ratio}}}:
+                   DERD-Net (mae_m) against MC-EMVS (reference_mae_m) on the pixels both estimated
         figures: {depth_comparison: {file, t_us: the window shown}}
         timing_s: {total, <pose source>.dsi, <pose source>.argmax, <pose source>.derdnet, tracking, mapping}
                   (gt.* is part of mapping when the keyframe windows served both, see GtPoseWindows)
@@ -60,8 +63,13 @@ def build_report(
         "depth": short,
         "depth_full": {k: v for k, v in full.items() if k != "relative_change"},
         **({"depth_by_gt_class": depth.by_gt_class} if depth.by_gt_class else {}),
+        **({"depth_same_pixels": _paired_dict(depth)} if depth.paired else {}),
         "timing_s": timings_s,
     }
+
+
+def _paired_dict(depth: PoseSourceDepth) -> dict:
+    return {source: {f: p.to_dict() for f, p in by_f.items()} for source, by_f in depth.paired.items()}
 
 
 def _unaligned(errors: TrajectoryErrors) -> dict:
@@ -107,6 +115,7 @@ def report_markdown(report: dict) -> str:
                     f"| {source} | {names[method]} | F_{f} | {m['mae_m']:.3f} | {m['median_ae_m']:.3f} | "
                     f"{m['bad_pix_pct']:.2f} | {m['n_points']} | {d_mean} | {d_median} |"
                 )
+    lines += _paired_table(report, names)
     lines += _class_table(report, names)
     figure = report.get("figures", {}).get("depth_comparison")
     if figure is not None:
@@ -127,6 +136,29 @@ def report_markdown(report: dict) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _paired_table(report: dict, names: dict[str, str]) -> list[str]:
+    """DERD-Net against the argmax on the pixels both estimated (none for old runs)."""
+    paired = report.get("depth_same_pixels")
+    if not paired:
+        return []
+    argmax = names["mcemvs"]
+    lines = [
+        "",
+        PAIRED_LEGEND.format(argmax=argmax),
+        "",
+        f"| Poses | Pixels | #Points | DERD-Net Mean Err [m] | {argmax} Mean Err [m] | Ratio |",
+        "|:---|:---|---:|---:|---:|---:|",
+    ]
+    for source, by_f in paired.items():
+        for f, p in by_f.items():
+            if p["n_points"]:
+                lines.append(
+                    f"| {source} | F_{f} | {p['n_points']} | {p['mae_m']:.3f} | {p['reference_mae_m']:.3f} "
+                    f"| {'–' if p['ratio'] is None else format(p['ratio'], '.3f')} |"
+                )
+    return lines
 
 
 def _class_table(report: dict, names: dict[str, str]) -> list[str]:

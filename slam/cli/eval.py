@@ -28,6 +28,7 @@ import numpy as np
 
 from core.errors import ConfigError
 from evaluation.gt_classes import CLASS_LEGEND
+from evaluation.paired_errors import PAIRED_LEGEND
 from mapping.pixel_selection import confidence_to_u8
 from sequences.registry import open_sequence
 from slam.cli import eval_run, eval_traj
@@ -41,6 +42,8 @@ from slam.depth_comparison import (
     comparison_table,
     default_weights,
     gt_class_table,
+    method_label,
+    paired_table,
     run_depth_comparison,
 )
 
@@ -211,6 +214,9 @@ def report_markdown(result: DepthComparison, figure_rows: int) -> str:
     titles = {"stereo": "Stereo (fused DSIs)", "monocular": "Monocular (left DSIs)"}
     for cameras in result.camera_setups:
         lines += ["", f"## {titles[cameras]}", "", comparison_table(result, cameras).rstrip()]
+        paired = paired_table(result, cameras)
+        if paired:
+            lines += ["", PAIRED_LEGEND.format(argmax=method_label("argmax", cameras)), "", paired.rstrip()]
         split = gt_class_table(result, cameras)
         if split:
             lines += ["", "Where the mean errors come from. " + CLASS_LEGEND, "", split.rstrip()]

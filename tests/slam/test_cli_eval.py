@@ -97,9 +97,11 @@ def test_markdown_has_the_papers_tables(run_dir):
     assert "## Stereo" in text and "## Monocular" in text
     for row in ("| MC-EMVS | stereo + F_orig |", "| EMVS + MF | monocular + F_denser |", "| DERD-Net |"):
         assert row in text, row
-    # 2 setups x 2 filters, in the metric tables and in the tables split by GT class
-    assert text.count("| DERD-Net multi-pixel without EL |") == 8
+    # 2 setups x 2 filters, in the metric tables, the same-pixel tables and the tables split by GT class
+    assert text.count("| DERD-Net multi-pixel without EL |") == 12
     assert text.count("Where the mean errors come from.") == 2
+    assert text.count("On the same pixels:") == 2
+    assert "| Algorithm | Modality | #Points | Mean Err [m] | EMVS Mean Err [m] | Ratio |" in text
 
 
 def test_figure_is_a_grid_of_windows_by_columns(run_dir):

@@ -139,6 +139,36 @@ def test_derdnet_maps_equal_predict_depth(street, tiny, result):
                 np.testing.assert_allclose(got, expected, rtol=1e-6, equal_nan=True)
 
 
+def test_derdnet_rows_are_paired_with_the_argmax_on_the_pixels_both_estimated(street, result):
+    # known answer: both maps finite and GT valid, recomputed from the kept maps of both windows
+    assert len(result.maps) == len(result.windows_us)
+    derd_methods = [m for m in METHODS if m.startswith("derdnet")]
+    assert {k for k in result.paired} == {
+        (c, m, f) for c in CAMERA_SETUPS for m in derd_methods for f in FILTERS
+    }
+    records = {(r["cameras"], r["method"], r["filter"]): r for r in result.to_dict()["results"]}
+    for (cameras, method, f), paired in result.paired.items():
+        errors, reference = [], []
+        for maps in result.maps:
+            est, ref, gt = (
+                np.asarray(a, np.float64)
+                for a in (maps.depth_m[(cameras, method, f)], maps.depth_m[(cameras, "argmax", f)], maps.gt_m)
+            )
+            both = np.isfinite(est) & np.isfinite(ref) & (gt > 0)
+            errors.append(np.abs(est[both] - gt[both]))
+            reference.append(np.abs(ref[both] - gt[both]))
+        errors, reference = np.concatenate(errors), np.concatenate(reference)
+        assert paired.n_points == errors.size > 0
+        assert paired.mae_m == pytest.approx(errors.mean(), rel=1e-9)
+        assert paired.reference_mae_m == pytest.approx(reference.mean(), rel=1e-9)
+        assert records[(cameras, method, f)]["same_pixels_as_argmax"]["ratio"] == pytest.approx(paired.ratio)
+    assert "same_pixels_as_argmax" not in records[("stereo", "argmax", "orig")]
+    # a shared pixel holds GT and both estimates, so there are at most as many as either row's
+    for (cameras, method, f), paired in result.paired.items():
+        assert paired.n_points <= result.metrics[(cameras, method, f)].n_valid
+        assert paired.n_points <= result.metrics[(cameras, "argmax", f)].n_valid
+
+
 def test_denser_filter_gives_more_points(result):
     for cameras in CAMERA_SETUPS:
         for method in METHODS:

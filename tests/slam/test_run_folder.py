@@ -62,6 +62,18 @@ def test_reprojection_windows_hold_the_reported_pixels(reprojection_run):
                 assert not np.isfinite(w["depth_gt"][~any_estimate]).any()
                 assert w["T_world_rv"].shape == (4, 4) and str(w["cameras"]) == "stereo"
         assert total == report["depth"][source]["derdnet"]["orig"]["n_points"]
+        # the same-pixel pairing: DERD-Net and MC-EMVS both finite, GT valid, over all windows
+        errors, reference = [], []
+        for path in files:
+            with np.load(path) as w:
+                d, m, gt = w["depth_derdnet_orig"], w["depth_mcemvs_orig"], w["depth_gt"]
+                both = np.isfinite(d) & np.isfinite(m) & (gt > 0)
+                errors.append(np.abs(d[both] - gt[both]))
+                reference.append(np.abs(m[both] - gt[both]))
+        paired = report["depth_same_pixels"][source]["orig"]
+        assert paired["n_points"] == sum(e.size for e in errors) > 0
+        assert paired["mae_m"] == pytest.approx(np.concatenate(errors).mean(), rel=1e-6)
+        assert paired["reference_mae_m"] == pytest.approx(np.concatenate(reference).mean(), rel=1e-6)
 
 
 def test_window_cloud_is_the_derdnet_depth_in_the_world_frame(reprojection_run):
@@ -104,11 +116,18 @@ def test_slam_eval_reproduces_the_reprojection_report(reprojection_run, tmp_path
                         assert split_again[source][method][f][name][key] == pytest.approx(
                             value, rel=1e-9, abs=1e-12, nan_ok=True
                         )
+    # DERD-Net against MC-EMVS on the pixels both estimated, pooled again from the window files
+    for source, by_filter in original["depth_same_pixels"].items():
+        for f, paired in by_filter.items():
+            assert paired["n_points"] > 0
+            for key, value in paired.items():
+                assert again["depth_same_pixels"][source][f][key] == pytest.approx(value, rel=1e-9)
     for key in ("ate_rmse_m", "are_rmse_deg", "num_pairs"):
         assert again["tracking"][key] == pytest.approx(original["tracking"][key], rel=1e-6)
     assert "| tracked | DERD-Net | F_orig |" in capsys.readouterr().out
     report_md = (reprojection_run / "report.md").read_text()
     assert "Where the mean errors come from." in report_md and "| Observable Err [m] |" in report_md
+    assert "On the same pixels:" in report_md and "| gt | F_orig |" in report_md
 
 
 def test_slam_eval_run_dir_shorthand_and_other_alignment(reprojection_run, tmp_path):
