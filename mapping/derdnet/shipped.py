@@ -41,9 +41,11 @@ memory; 1 h 28 min and 17.2 GB peak memory on the AVX2-only EPYC). A 9x9 Sub-DSI
 Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.31 m (even) and 1.33 m (odd)
 (7x7 before the widening 1.42 / 1.42 m, before its restart 1.49 / 1.43 m, 12 epochs: 1.66 / 1.57 m),
 multi-pixel 1.57 / 1.59 m (before the restart 1.66 / 1.62 m), monocular 2.01 / 2.01 m. On the held-out
-synthetic_street, in the default ``slam-run``, the 7x7 stereo weights gave an F_orig MAE of 2.41 m against
-MC-EMVS's 4.00 m (F_denser 2.81 m on 2.6x the points; the 9x9 weights' default run is not measured yet,
-their 20-window figures are below); before the restart 2.44 m (F_denser 2.85 m), 12 epochs gave 2.57 m
+synthetic_street, in the default ``slam-run`` (28.7 min on the AVX2-only EPYC), the 9x9 stereo weights
+give an F_orig MAE of 2.349 m against MC-EMVS's 3.999 m (on the pixels both estimated, 2.349 against
+4.018 m: 0.585x), F_denser 2.706 m on 2.6x the points, and the tracking against their maps ATE 1.56 cm
+and ARE 0.180°. The 7x7 weights gave 2.406 m (0.601x on the same pixels), F_denser 2.807 m, ATE 1.62 cm
+and ARE 0.160°; before their restart 2.44 m (F_denser 2.85 m), 12 epochs gave 2.57 m
 (F_denser 3.01 m), six layouts 2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against
 4.02 m. ``slam-eval depth`` over all 98 windows: multi-pixel F_orig 2.76 m against MC-EMVS's 3.99 m, on
 3.7x its points (before the restart 2.82 m, three layouts: 3.23 m), F_denser 3.09 m (before the restart
