@@ -88,8 +88,9 @@ monocular           49 337    2.9 mm   9.3 cm   259 cm    29.9 % (one pixel; the
 5.8 and 9.5 s (``benchmarks/bench_bf16_accuracy.py``) the shipped stereo ones (9x9: the 7x7 restart widened
 and trained 6 more epochs) give 1.1 mm, 8.4 cm, 53 cm and 2.9 % (30 723 pixels; the 7x7 ones before them, 24
 epochs and a 6-epoch restart, 1.3 mm, 11.4 cm, 71 cm and 3.1 % on 30 898; the four stereo weights before
-those: 1.2-1.4 mm, 9.7-12.2 cm, 43-70 cm, 2.0-4.3 %), the shipped multi-pixel ones (12 epochs and a 6-epoch
-restart) 1.5 mm, 13.6 cm, 61 cm and 4.6 % (101 592 pixels), the shipped monocular ones 1.5 mm, 8.3 cm, 68 cm
+those: 1.2-1.4 mm, 9.7-12.2 cm, 43-70 cm, 2.0-4.3 %), the shipped multi-pixel ones (9x9, widened the same
+way) 1.2 mm, 7.3 cm, 29 cm and 1.5 % (101 035 pixels; the 7x7 ones before them 1.5 mm, 13.6 cm, 61 cm and
+4.6 % on 101 592), the shipped monocular ones 1.5 mm, 8.3 cm, 68 cm
 and 2.8 % (42 976 pixels). The longer-trained shipped weights answer more
 sharply than the 3-epoch ones (median 1.6-1.8 mm, p99 4.7-6.4 cm, max 18-35 cm), so rounding moves the
 tail more; on the small 192x144 test street, off the weights' resolution, the medians are 5.5-15.5 mm.

@@ -4,65 +4,77 @@ They were trained on the toolkit's synthetic training drives (``synthetic_street
 streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 m) with::
 
     TWELVE=$(printf 'synthetic_street_train%d ' $(seq 1 12))
-    slam-train --config configs/training/synthetic_street.yaml --epochs 24 --lr-schedule cosine \
-        --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo24
-    slam-train --config configs/training/synthetic_street.yaml --epochs 6 --lr 3e-4 --lr-schedule cosine \
-        --seed 1 --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/stereo7x7 \
+    TRAIN="slam-train --config configs/training/synthetic_street.yaml --lr-schedule cosine \
+        --sequences $TWELVE --max-samples-per-dsi 1000"
+    $TRAIN --epochs 24 --out runs/derdnet/stereo24
+    $TRAIN --epochs 6 --lr 3e-4 --seed 1 --out runs/derdnet/stereo7x7 \
         --init-weights runs/derdnet/stereo24/even_model.pth runs/derdnet/stereo24/odd_model.pth
-    slam-train --config configs/training/synthetic_street.yaml --epochs 6 --lr 3e-4 --lr-schedule cosine \
-        --seed 3 --radius 4 --widen-init --sequences $TWELVE --max-samples-per-dsi 1000 \
-        --out runs/derdnet/stereo \
+    $TRAIN --epochs 6 --lr 3e-4 --seed 3 --radius 4 --widen-init --out runs/derdnet/stereo \
         --init-weights runs/derdnet/stereo7x7/even_model.pth runs/derdnet/stereo7x7/odd_model.pth
-    slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
-        --multipixel --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/multipixel12
-    slam-train --config configs/training/synthetic_street.yaml --epochs 6 --lr 3e-4 --lr-schedule cosine \
-        --seed 1 --multipixel --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/multipixel \
+    $TRAIN --epochs 12 --multipixel --out runs/derdnet/multipixel12
+    $TRAIN --epochs 6 --lr 3e-4 --seed 1 --multipixel --out runs/derdnet/multipixel7x7 \
         --init-weights runs/derdnet/multipixel12/even_model.pth runs/derdnet/multipixel12/odd_model.pth
-    slam-train --config configs/training/synthetic_street.yaml --epochs 12 --lr-schedule cosine \
-        --monocular --sequences $TWELVE --max-samples-per-dsi 1000 --out runs/derdnet/monocular
-
-(Cosine learning rates over 24 epochs for stereo and 12 for the other kinds instead of the paper's 3
-constant ones, which leave the synthetic training set underfitted, and twelve street layouts instead of
-the preset's three: 456k samples, 8.9 GB, which training holds once. The stereo and multi-pixel weights
-then restart for 6 epochs at a lower rate (a warm restart) on another 1000 pixels of each DSI
-(``--seed 1``; the 24 stereo epochs had fitted their own pixels to 1.13 / 1.09 m against 1.49 / 1.43 m
-on validation); the validation DSIs are the same, so the restarts see none of them. The shipped restarts
-started from the then-shipped 24- and 12-epoch files, which the sidecars' ``init_weights`` name with
-their SHA-256. The stereo weights then grow from 7x7 to 9x9 Sub-DSIs (the paper's sensitivity study found
-5 % lower MAE with 9x9 after one epoch): :func:`mapping.derdnet.model.widen_radius` embeds the 7x7
-restart's weights so that they first compute their 7x7 answer on each Sub-DSI's centre, and 6 epochs on
-another 1000 pixels of each DSI (``--seed 3``) learn what the border adds (456k 9x9 samples, 14.8 GB in
-memory; 1 h 28 min and 17.2 GB peak memory on the AVX2-only EPYC). A 9x9 Sub-DSI costs 1.5x the FLOPs of a
-7x7 one; the fast forward runs it at a higher share of the matmul peak (``benchmarks/bench_derd.py
---radius 4``, back to back with ``--radius 3`` on that EPYC: 3.6k against 3.9k Sub-DSIs/s, 87 % against
-64 % of the peak). Each drive is simulated on first use (~2.5 min, then cached); on 2 Sapphire Rapids cores a
-12-epoch training takes ~30 min, the 24-epoch one ~65 min (an AVX2-only EPYC takes ~2-3x as long: the 7x7
-6-epoch restarts took 1 h 22 min for stereo and 1 h 7 min for multi-pixel).
-Validation MAE of the members (every 10th DSI of the twelve layouts): stereo 1.31 m (even) and 1.33 m (odd)
-(7x7 before the widening 1.42 / 1.42 m, before its restart 1.49 / 1.43 m, 12 epochs: 1.66 / 1.57 m),
-multi-pixel 1.57 / 1.59 m (before the restart 1.66 / 1.62 m), monocular 2.01 / 2.01 m. On the held-out
-synthetic_street, in the default ``slam-run`` (28.7 min on the AVX2-only EPYC), the 9x9 stereo weights
-give an F_orig MAE of 2.349 m against MC-EMVS's 3.999 m (on the pixels both estimated, 2.349 against
-4.018 m: 0.585x), F_denser 2.706 m on 2.6x the points, and the tracking against their maps ATE 1.56 cm
-and ARE 0.180°. The 7x7 weights gave 2.406 m (0.601x on the same pixels), F_denser 2.807 m, ATE 1.62 cm
-and ARE 0.160°; before their restart 2.44 m (F_denser 2.85 m), 12 epochs gave 2.57 m
-(F_denser 3.01 m), six layouts 2.63 m (2000 per DSI) and 2.69 m (1000 per DSI), three layouts 2.87 m against
-4.02 m. ``slam-eval depth`` over all 98 windows: multi-pixel F_orig 2.76 m against MC-EMVS's 3.99 m, on
-3.7x its points (before the restart 2.82 m, three layouts: 3.23 m), F_denser 3.09 m (before the restart
-3.16 m); monocular F_orig 3.58 m against EMVS's 5.63 m (three layouts and 20 epochs: 3.91 m). Stereo
-weights trained for 12 epochs on F_orig pixels instead of F_denser ones (``--filter orig``) gave 2.61 m
-on F_orig and 3.53 m on F_denser. A further 6-epoch restart of the 7x7 stereo weights on six new
-layouts (``--seed 2 --sequences $(printf 'synthetic_street_train%d ' $(seq 13 18))``) lowered the
-validation MAE on those layouts to 1.34 / 1.37 m but not the held-out street's: ``slam-eval depth
---max-windows 20`` gives F_orig 2.280 m and F_denser 2.870 m against the 7x7 weights' 2.274 /
-2.860 m (MC-EMVS: 3.560 m), so they do not ship. On those 20 windows the 9x9 weights give 2.220 m (F_orig)
-and 2.775 m (F_denser), lower in every ground-truth class; their Sub-DSIs leave out the pixels 3 px from
-the border, 0.5 % of the points (63 611 F_orig pixels with GT against 63 962). On the 18 windows of
-5.2-7.2 s (``--time-range 5.2 7.2``) they give 1.699 / 2.185 m against the 7x7 weights' 1.729 / 2.246 m
-(MC-EMVS: 2.410 / 3.967 m).)
+    $TRAIN --epochs 6 --lr 3e-4 --seed 3 --multipixel --radius 4 --widen-init --out runs/derdnet/multipixel \
+        --init-weights runs/derdnet/multipixel7x7/even_model.pth runs/derdnet/multipixel7x7/odd_model.pth
+    $TRAIN --epochs 12 --monocular --out runs/derdnet/monocular
 
 followed by ``python -m mapping.derdnet.shipped runs/derdnet``, which strips the optimizer state and
 copies ``{even,odd}_model.pth`` with their sidecars into ``mapping/derdnet/weights/<kind>_<member>.pth``.
+
+Why this recipe:
+
+* Cosine learning rates over 24 epochs (stereo) and 12 (the other kinds) instead of the paper's 3
+  constant ones, which leave the synthetic training set underfitted; twelve street layouts instead of
+  the preset's three (456k samples, 8.9 GB at 7x7, which training holds once).
+* Warm restarts: 6 epochs at a lower rate on another 1000 pixels of each DSI (``--seed 1``; the 24
+  stereo epochs had fitted their own pixels to 1.13 / 1.09 m against 1.49 / 1.43 m on validation).
+  The validation DSIs are the same, so no restart sees them. Each restart starts from the then-shipped
+  files, which the sidecars' ``init_weights`` name with their SHA-256.
+* 9x9 Sub-DSIs for stereo and multi-pixel (the paper's sensitivity study found 5 % lower MAE than 7x7
+  after one epoch): :func:`mapping.derdnet.model.widen_radius` embeds the 7x7 restart's weights so that
+  they first compute their 7x7 answer on each Sub-DSI's centre, and 6 epochs on another 1000 pixels of
+  each DSI (``--seed 3``) learn what the border adds. 456k 9x9 samples are 14.8 GB in memory; on the
+  AVX2-only EPYC the stereo widening took 1 h 28 min, the multi-pixel one 1 h 6 min, both 17.3 GB peak.
+  A 9x9 Sub-DSI costs 1.5x the FLOPs of a 7x7 one, and the fast forward runs it at a higher share of
+  the matmul peak (``benchmarks/bench_derd.py --radius 4``, back to back with ``--radius 3`` on that
+  EPYC: 3.6k against 3.9k Sub-DSIs/s, 87 % against 64 % of the peak). 9x9 Sub-DSIs leave out the
+  selected pixels 3 px from the border (0.5 % of the F_orig points).
+* Each drive is simulated on first use (~2.5 min, then cached). On 2 Sapphire Rapids cores a 12-epoch
+  training takes ~30 min, the 24-epoch one ~65 min; an AVX2-only EPYC takes ~2-3x as long.
+
+Validation MAE of the members (every 10th DSI of the twelve layouts, even / odd, m):
+
+=========== =========== =========== ==================================
+kind        shipped     7x7 restart first training (epochs)
+=========== =========== =========== ==================================
+stereo      1.31 / 1.33 1.42 / 1.42 1.49 / 1.43 (24; 12: 1.66 / 1.57)
+multi-pixel 1.43 / 1.47 1.57 / 1.59 1.66 / 1.62 (12)
+monocular   2.01 / 2.01 --          2.01 / 2.01 (12, shipped)
+=========== =========== =========== ==================================
+
+On the held-out ``synthetic_street`` (MAE in m):
+
+* The default ``slam-run`` (GT-pose rows; 28.7 min on the AVX2-only EPYC): the 9x9 stereo weights give
+  F_orig 2.349 against MC-EMVS's 3.999 (on the pixels both estimated 2.349 against 4.018: 0.585x),
+  F_denser 2.706 on 2.6x the points, and tracking against their maps ATE 1.56 cm, ARE 0.180°. The 7x7
+  weights gave 2.406 (0.601x on the same pixels), F_denser 2.807, ATE 1.62 cm, ARE 0.160°; before their
+  restart 2.44 (F_denser 2.85), 12 epochs 2.57 (3.01), six layouts 2.63 (2000 per DSI) and 2.69 (1000
+  per DSI), three layouts 2.87 against 4.02.
+* ``slam-eval depth --max-windows 20`` (MC-EMVS F_orig 3.560, F_denser 5.506): stereo 9x9 2.220 /
+  2.775 against 7x7 2.274 / 2.860, lower in every ground-truth class; multi-pixel 9x9 2.692 / 3.072
+  against 7x7 2.784 / 3.212 (same-pixel ratio on F_orig 0.634 against 0.659; on monocular DSIs 5.669
+  against 5.914). On the 18 windows of 5.2-7.2 s (``--time-range 5.2 7.2``; MC-EMVS 2.410 / 3.967)
+  stereo 9x9 gives 1.699 / 2.185 against 7x7 1.729 / 2.246.
+* ``slam-eval depth`` over all 98 windows: multi-pixel 9x9 F_orig 2.666 against MC-EMVS's 3.992 on
+  3.7x its points (same-pixel ratio 0.599), F_denser 2.917 (7x7: 2.762 / 3.092, before their restart
+  2.82 / 3.16, three layouts 3.23); monocular F_orig 3.58 against EMVS's 5.63 (three layouts and 20
+  epochs: 3.91).
+
+Tried and not shipped: stereo weights trained for 12 epochs on F_orig pixels instead of F_denser ones
+(``--filter orig``) gave 2.61 on F_orig and 3.53 on F_denser in the default run. A further 6-epoch
+restart of the 7x7 stereo weights on six new layouts (``--seed 2 --sequences $(printf
+'synthetic_street_train%d ' $(seq 13 18))``) lowered the validation MAE on those layouts to
+1.34 / 1.37 m but not the held-out street's (20 windows: 2.280 / 2.870 against 2.274 / 2.860).
 """
 
 from __future__ import annotations
