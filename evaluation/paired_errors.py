@@ -70,13 +70,14 @@ def paired_error(estimate_m: np.ndarray, reference_m: np.ndarray, gt_m: np.ndarr
             f"paired_error needs maps of one shape, got estimate {np.shape(estimate_m)}, "
             f"reference {np.shape(reference_m)}, GT {np.shape(gt_m)}"
         )
-    est, ref, gt = (np.asarray(a, np.float64) for a in (estimate_m, reference_m, gt_m))
+    est, ref, gt = (np.asarray(a) for a in (estimate_m, reference_m, gt_m))
     both = np.isfinite(est) & np.isfinite(ref) & (gt > 0)  # NaN > 0 is False: drops NaN GT too
     n = int(np.count_nonzero(both))
     if n == 0:
         return PairedError(0, math.nan, math.nan)
-    g = gt[both]
-    return PairedError(n, float(np.abs(est[both] - g).mean()), float(np.abs(ref[both] - g).mean()))
+    # float64 on the selected pixels only: the maps are called per window and method
+    e, r, g = (a[both].astype(np.float64) for a in (est, ref, gt))
+    return PairedError(n, float(np.abs(e - g).mean()), float(np.abs(r - g).mean()))
 
 
 def pool_paired_errors(parts: Iterable[PairedError]) -> PairedError:
