@@ -85,8 +85,9 @@ monocular           49 337    2.9 mm   9.3 cm   259 cm    29.9 % (one pixel; the
 =================== ========= ======== ======== ========= =================================
 
 (one member alone: 2.5-3.2 mm, 13-27 cm, 73-132 cm.) The rows are of earlier weights; on the windows at 2.2,
-5.8 and 9.5 s (``benchmarks/bench_bf16_accuracy.py``) the shipped stereo ones (9x9: the 7x7 restart widened
-and trained 6 more epochs) give 1.1 mm, 8.4 cm, 53 cm and 2.9 % (30 723 pixels; the 7x7 ones before them, 24
+5.8 and 9.5 s (``benchmarks/bench_bf16_accuracy.py``) the shipped stereo ones (9x9, two restarts after
+widening the 7x7 ones) give 1.1 mm, 10.8 cm, 91 cm and 3.3 % (30 723 pixels; the first 9x9 ones 1.1 mm,
+8.4 cm, 53 cm and 2.9 % on the same pixels; the 7x7 ones before them, 24
 epochs and a 6-epoch restart, 1.3 mm, 11.4 cm, 71 cm and 3.1 % on 30 898; the four stereo weights before
 those: 1.2-1.4 mm, 9.7-12.2 cm, 43-70 cm, 2.0-4.3 %), the shipped multi-pixel ones (9x9, widened the same
 way) 1.2 mm, 7.3 cm, 29 cm and 1.5 % (101 035 pixels; the 7x7 ones before them 1.5 mm, 13.6 cm, 61 cm and

@@ -9,8 +9,10 @@ streets seen by the zurich_city_04 stereo calibration, D = 100 planes over 4-50 
     $TRAIN --epochs 24 --out runs/derdnet/stereo24
     $TRAIN --epochs 6 --lr 3e-4 --seed 1 --out runs/derdnet/stereo7x7 \
         --init-weights runs/derdnet/stereo24/even_model.pth runs/derdnet/stereo24/odd_model.pth
-    $TRAIN --epochs 6 --lr 3e-4 --seed 3 --radius 4 --widen-init --out runs/derdnet/stereo \
+    $TRAIN --epochs 6 --lr 3e-4 --seed 3 --radius 4 --widen-init --out runs/derdnet/stereo9x9 \
         --init-weights runs/derdnet/stereo7x7/even_model.pth runs/derdnet/stereo7x7/odd_model.pth
+    $TRAIN --epochs 6 --lr 3e-4 --seed 4 --radius 4 --out runs/derdnet/stereo \
+        --init-weights runs/derdnet/stereo9x9/even_model.pth runs/derdnet/stereo9x9/odd_model.pth
     $TRAIN --epochs 12 --multipixel --out runs/derdnet/multipixel12
     $TRAIN --epochs 6 --lr 3e-4 --seed 1 --multipixel --out runs/derdnet/multipixel7x7 \
         --init-weights runs/derdnet/multipixel12/even_model.pth runs/derdnet/multipixel12/odd_model.pth
@@ -35,6 +37,8 @@ Why this recipe:
   they first compute their 7x7 answer on each Sub-DSI's centre, and 6 epochs on another 1000 pixels of
   each DSI (``--seed 3``) learn what the border adds. 456k 9x9 samples are 14.8 GB in memory; on the
   AVX2-only EPYC the stereo widening took 1 h 28 min, the multi-pixel one 1 h 6 min, both 17.3 GB peak.
+  The stereo weights had one more 6-epoch restart at 9x9 on another 1000 pixels of each DSI
+  (``--seed 4``; 1 h 19 min, 17.2 GB).
   A 9x9 Sub-DSI costs 1.5x the FLOPs of a 7x7 one, and the fast forward runs it at a higher share of
   the matmul peak (``benchmarks/bench_derd.py --radius 4``, back to back with ``--radius 3`` on that
   EPYC: 3.6k against 3.9k Sub-DSIs/s, 87 % against 64 % of the peak). 9x9 Sub-DSIs leave out the
@@ -47,24 +51,30 @@ Validation MAE of the members (every 10th DSI of the twelve layouts, even / odd,
 =========== =========== =========== ==================================
 kind        shipped     7x7 restart first training (epochs)
 =========== =========== =========== ==================================
-stereo      1.31 / 1.33 1.42 / 1.42 1.49 / 1.43 (24; 12: 1.66 / 1.57)
+stereo      1.31 / 1.29 1.42 / 1.42 1.49 / 1.43 (24; 12: 1.66 / 1.57)
 multi-pixel 1.43 / 1.47 1.57 / 1.59 1.66 / 1.62 (12)
 monocular   2.01 / 2.01 --          2.01 / 2.01 (12, shipped)
 =========== =========== =========== ==================================
 
+Each restart validates on its own pixels of the same DSIs (``--seed``), and 1000 heavy-tailed errors
+per DSI differ by a few percent between seeds: on the pixels of the ``--seed 4`` restart the first 9x9
+stereo weights (1.31 / 1.33 on their own) give 1.35 for the even member, the shipped ones 1.31.
+
 On the held-out ``synthetic_street`` (MAE in m):
 
-* The default ``slam-run`` (GT-pose rows; 28.7 min on the AVX2-only EPYC): the 9x9 stereo weights give
-  F_orig 2.349 against MC-EMVS's 3.999 (on the pixels both estimated 2.349 against 4.018: 0.585x),
-  F_denser 2.706 on 2.6x the points, and tracking against their maps ATE 1.56 cm, ARE 0.180°. The 7x7
-  weights gave 2.406 (0.601x on the same pixels), F_denser 2.807, ATE 1.62 cm, ARE 0.160°; before their
+* The default ``slam-run`` (GT-pose rows; 28.7 min on the AVX2-only EPYC, 44.6 min beside other
+  work): the shipped stereo weights give F_orig 2.319 against MC-EMVS's 3.999 (on the pixels both
+  estimated 2.319 against 4.018: 0.577x), F_denser 2.661 on 2.6x the points (1 233 229 against
+  474 838), and tracking against their maps ATE 1.58 cm, ARE 0.195°. The same 95 windows with the
+  first 9x9 weights gave 2.349 (0.585x), F_denser 2.706, ATE 1.56 cm, ARE 0.180°; the 7x7
+  weights 2.406 (0.601x on the same pixels), F_denser 2.807, ATE 1.62 cm, ARE 0.160°; before their
   restart 2.44 (F_denser 2.85), 12 epochs 2.57 (3.01), six layouts 2.63 (2000 per DSI) and 2.69 (1000
   per DSI), three layouts 2.87 against 4.02.
-* ``slam-eval depth --max-windows 20`` (MC-EMVS F_orig 3.560, F_denser 5.506): stereo 9x9 2.220 /
-  2.775 against 7x7 2.274 / 2.860, lower in every ground-truth class; multi-pixel 9x9 2.692 / 3.072
-  against 7x7 2.784 / 3.212 (same-pixel ratio on F_orig 0.634 against 0.659; on monocular DSIs 5.669
-  against 5.914). On the 18 windows of 5.2-7.2 s (``--time-range 5.2 7.2``; MC-EMVS 2.410 / 3.967)
-  stereo 9x9 gives 1.699 / 2.185 against 7x7 1.729 / 2.246.
+* ``slam-eval depth --max-windows 20`` (MC-EMVS F_orig 3.560, F_denser 5.506): the first 9x9 stereo
+  weights 2.220 / 2.775 against 7x7 2.274 / 2.860, lower in every ground-truth class; multi-pixel 9x9
+  2.692 / 3.072 against 7x7 2.784 / 3.212 (same-pixel ratio on F_orig 0.634 against 0.659; on
+  monocular DSIs 5.669 against 5.914). On the 18 windows of 5.2-7.2 s (``--time-range 5.2 7.2``;
+  MC-EMVS 2.410 / 3.967) the first 9x9 stereo weights give 1.699 / 2.185 against 7x7 1.729 / 2.246.
 * ``slam-eval depth`` over all 98 windows: multi-pixel 9x9 F_orig 2.666 against MC-EMVS's 3.992 on
   3.7x its points (same-pixel ratio 0.599), F_denser 2.917 (7x7: 2.762 / 3.092, before their restart
   2.82 / 3.16, three layouts 3.23); monocular F_orig 3.58 against EMVS's 5.63 (three layouts and 20
